@@ -1,0 +1,134 @@
+"""Writers of an evaluation's results: ``metrics.json`` and ``report.md``.
+
+The Markdown table follows the layout of the paper's Table 1 (Method, gamma, AUC_opt, AUC_avr,
+ratio, EPE, 1/3/5 px error) with KITTI's D1-all appended (and D1-bg / D1-fg when present).
+Every file is written atomically (temporary file, then rename), so an interrupted or failed run
+never leaves a half-written report over an earlier complete one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+__all__ = ["atomic_write_bytes", "atomic_write_text", "format_table", "write_metrics_json",
+           "write_report"]
+
+# (header, metrics.json key) in the paper's column order.
+_COLUMNS = (
+    ("Method", None),
+    ("γ", "gamma"),
+    ("AUC_opt", "auc_opt"),
+    ("AUC_avr", "auc_avr"),
+    ("ratio", "ratio"),
+    ("EPE", "epe"),
+    ("1px Error", "bad1"),
+    ("3px Error", "bad3"),
+    ("5px Error", "bad5"),
+    ("D1-all", "d1_all"),
+)
+_KITTI_COLUMNS = (("D1-bg", "d1_bg"), ("D1-fg", "d1_fg"))
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Writes ``data`` to ``path`` through a temporary file in the same folder and a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def write_metrics_json(path: Path, metrics: Mapping) -> None:
+    atomic_write_text(path, json.dumps(metrics, indent=2, sort_keys=False) + "\n")
+
+
+def _metric_cell(value: object) -> str:
+    return f"{value:.4f}" if isinstance(value, (int, float)) else "-"
+
+
+def _gamma_cell(value: object) -> str:
+    return f"{value:g}" if isinstance(value, (int, float)) else "-"
+
+
+def format_table(models: Mapping[str, Mapping]) -> str:
+    """The Markdown table of ``metrics["models"]``, one row per model in insertion order.
+
+    Missing or ``None`` values (confidence fields of a model without confidence) print as ``-``.
+
+    Example:
+        >>> print(format_table({"baseline": {"epe": 1.5, "bad1": 0.2}}).splitlines()[2])
+        | baseline | - | - | - | - | 1.5000 | 0.2000 | - | - | - |
+    """
+    columns = list(_COLUMNS)
+    if any(entry.get(key) is not None for entry in models.values() for _, key in _KITTI_COLUMNS):
+        columns += _KITTI_COLUMNS
+    lines = ["| " + " | ".join(header for header, _ in columns) + " |",
+             "|" + "|".join("---" for _ in columns) + "|"]
+    for name, entry in models.items():
+        cells = [name, _gamma_cell(entry.get("gamma"))]
+        cells += [_metric_cell(entry.get(key)) for _, key in columns[2:]]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_report(
+    path: Path,
+    metrics: Mapping,
+    *,
+    title: str,
+    roc_image: str | None = None,
+    panels: Sequence[str] = (),
+    notes: Sequence[str] = (),
+) -> None:
+    """Writes ``report.md``: title, what was evaluated and how, the table, the ROC plot, panels.
+
+    Args:
+        path: the Markdown file to write.
+        metrics: the ``metrics.json`` content.
+        roc_image: path of the ROC plot relative to the report's folder.
+        panels: paths of panel images relative to the report's folder.
+        notes: extra paragraphs (e.g. training budgets of a demo).
+    """
+    conventions = metrics.get("conventions", {})
+    lines = [f"# {title}", ""]
+    lines.append(f"Dataset: {metrics.get('dataset', '?')}, {metrics.get('num_images', '?')} "
+                 f"images; test resolution: {metrics.get('resolution') or 'native'}.")
+    lines.append("")
+    if conventions:
+        lines.append(
+            f"EPE, n px Error and D1-all are {conventions.get('disparity_reduction', '?')} over "
+            f"the valid ground-truth pixels at the ground truth's resolution; AUC_avr is the "
+            f"mean of per-image AUCs of the confidence ROC with theta = "
+            f"{conventions.get('roc_threshold', '?')} px, AUC_opt the mean of per-image optimal "
+            f"AUCs and ratio = AUC_opt / AUC_avr (higher is better, at most 1). "
+            f"D1: |d - d_gt| > 3 px and > 5 % of d_gt."
+        )
+        lines.append("")
+    lines.append(format_table(metrics["models"]))
+    for note in notes:
+        lines += [note, ""]
+    if roc_image:
+        lines += ["## Confidence ROC", "",
+                  "Error rate of the most confident pixels against their share (density); dashed: "
+                  "the optimal curve for each model's full-density error rate.", "",
+                  f"![ROC curves]({roc_image})", ""]
+    if panels:
+        lines += ["## Panels", "",
+                  "Reference, ground truth, then per model: disparity, error map, confidence "
+                  "(dark = low).", ""]
+        lines += [f"![{Path(p).stem}]({p})" for p in panels]
+        lines.append("")
+    atomic_write_text(path, "\n".join(lines))
