@@ -1,0 +1,511 @@
+"""Typed training configuration: nested dataclasses, YAML presets and ``key=value`` overrides.
+
+A configuration is a :class:`TrainConfig` with one section per concern (``data``, ``model``,
+``loss``, ``optim``, ``train``). It is read from a preset name (a YAML file shipped in
+``focused_stereo/configs``) or a YAML path, then overridden by dotted ``section.key=value``
+strings whose values are parsed as YAML and coerced to the field's declared type::
+
+    cfg = load_config("cpu-small", overrides=["loss.gamma=0.0", "data.crop=[64, 128]"])
+
+Unknown keys and presets raise :class:`ConfigError` naming the key and what is valid; a YAML file
+may leave keys out (they keep the defaults below, which are the paper's hyper-parameters).
+Sizes are always ``[height, width]``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Union, get_args, get_origin, get_type_hints
+
+import yaml
+
+from focused_stereo.errors import ConfigError
+
+__all__ = [
+    "ConfigError",
+    "DataConfig",
+    "LossConfig",
+    "ModelConfig",
+    "OptimConfig",
+    "RunConfig",
+    "TrainConfig",
+    "available_presets",
+    "config_from_dict",
+    "config_to_dict",
+    "load_config",
+    "preset_path",
+    "save_config",
+]
+
+# Finest scale first, as the model returns them. DispNet-family schedules move the weight from the
+# coarse to the fine scales as training goes on; CRL published none, so this one is our choice.
+PAPER_WEIGHT_SCHEDULE: list[tuple[int, list[float]]] = [
+    (0, [0.32, 0.16, 0.08, 0.04, 0.02, 0.01, 0.005]),
+    (50_000, [0.5, 0.32, 0.16, 0.08, 0.04, 0.0, 0.0]),
+    (100_000, [1.0, 0.5, 0.25, 0.0, 0.0, 0.0, 0.0]),
+    (150_000, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
+]
+
+
+@dataclass
+class DataConfig:
+    """Training and validation data.
+
+    Attributes:
+        dataset: registered dataset name (``focused_stereo.build.available_datasets()``).
+        root: dataset folder (unused by ``flying-shapes``, which renders its scenes).
+        train_split: split the training samples come from.
+        val_split: split of the held-out validation samples.
+        holdout: when > 0, the last ``holdout`` samples of ``train_split`` are the validation set
+            (and are not trained on) instead of ``val_split``: for datasets without a labelled
+            test split, such as KITTI 2015.
+        val_limit: validate on at most this many samples (the first ones); ``None``: all.
+        crop: random training crop ``[height, width]``; ``None``: whole images.
+        val_resize: validation images resized to ``[height, width]`` (disparity scaled
+            accordingly); ``None``: native size.
+        photometric: random photometric augmentation of training pairs.
+        render_pass: FlyingThings3D render pass, ``"clean"`` or ``"final"``.
+        size: FlyingShapes image size ``[height, width]``.
+        length: number of FlyingShapes training scenes.
+        val_length: number of FlyingShapes validation scenes.
+        max_disparity: largest FlyingShapes disparity in pixels.
+        difficulty: FlyingShapes scene difficulty.
+    """
+
+    dataset: str = "flying-shapes"
+    root: str | None = None
+    train_split: str = "train"
+    val_split: str = "test"
+    holdout: int = 0
+    val_limit: int | None = None
+    crop: tuple[int, int] | None = None
+    val_resize: tuple[int, int] | None = None
+    photometric: bool = False
+    render_pass: str = "clean"
+    size: tuple[int, int] = (64, 128)
+    length: int = 1024
+    val_length: int = 64
+    max_disparity: float = 16.0
+    difficulty: float = 0.5
+
+
+@dataclass
+class ModelConfig:
+    """DispFullNet shape (its confidence heads follow from the loss).
+
+    Attributes:
+        width: channel multiplier (1.0 is the published network).
+        max_displacement: correlation range at 1/4 resolution (40 is +-160 px at full resolution).
+    """
+
+    width: float = 1.0
+    max_displacement: int = 40
+
+
+@dataclass
+class LossConfig:
+    """Multi-scale training loss.
+
+    Attributes:
+        name: ``"l1"`` (baseline, no confidence), ``"focused-l1"`` or ``"focused-l2"``.
+        prior: confidence prior of the focused losses: ``"power"``, ``"uniform"`` or ``"beta"``.
+        gamma: exponent of the power prior ``p(c) ~ c**gamma``.
+        k: slope of the variance map ``b(c) = a - k * c``.
+        a: intercept of the variance map (``a > k`` keeps ``b > 0``).
+        weight_schedule: ``[step, weights]`` pairs, weights finest scale first; from ``step`` on
+            (until the next pair) the scales are weighted by ``weights``. The first step is 0.
+    """
+
+    name: str = "focused-l1"
+    prior: str = "power"
+    gamma: float = 1.0
+    k: float = 4.0
+    a: float = 5.0
+    weight_schedule: list[tuple[int, list[float]]] = field(
+        default_factory=lambda: [(step, list(w)) for step, w in PAPER_WEIGHT_SCHEDULE]
+    )
+
+
+@dataclass
+class OptimConfig:
+    """Adam with a multi-step learning-rate schedule (stepped once per iteration).
+
+    Attributes:
+        lr: initial learning rate.
+        betas: Adam's ``(beta1, beta2)``.
+        weight_decay: L2 penalty added by Adam.
+        milestones: iterations at which the learning rate is multiplied by ``gamma``.
+        gamma: learning-rate factor at each milestone.
+    """
+
+    lr: float = 5e-5
+    betas: tuple[float, float] = (0.9, 0.999)
+    weight_decay: float = 0.0
+    milestones: list[int] = field(default_factory=lambda: [50_000, 100_000, 150_000])
+    gamma: float = 0.5
+
+
+@dataclass
+class RunConfig:
+    """How training runs.
+
+    Attributes:
+        batch_size: samples per step *per process*; under ``torchrun`` the global batch is
+            ``batch_size * WORLD_SIZE``.
+        iterations: optimiser steps in total.
+        seed: seeds the initialisation and, with the epoch and sample index, the data order and
+            augmentation (so a resumed run sees the same batches).
+        device: ``"auto"`` (CUDA when available), ``"cpu"``, ``"cuda"`` or ``"cuda:N"``.
+        amp: mixed precision on CUDA (ignored, with a warning, on CPU).
+        amp_dtype: ``"bfloat16"`` or ``"float16"`` (the latter with gradient scaling).
+        channels_last: channels-last memory format for the model and inputs.
+        workers: DataLoader worker processes.
+        log_every: steps between log records (and progress-bar updates of loss / EPE).
+        val_every: steps between validations (0: only at the end).
+        val_batch_size: validation batch size.
+        ckpt_every: steps between checkpoints (0: only at the end).
+        keep_checkpoints: numbered ``step_XXXXXXX.pt`` snapshots kept besides ``last.pt``.
+        init_from: checkpoint whose model weights initialise training (fine-tuning);
+            ``None``: random initialisation.
+    """
+
+    batch_size: int = 8
+    iterations: int = 170_000
+    seed: int = 0
+    device: str = "auto"
+    amp: bool = False
+    amp_dtype: str = "bfloat16"
+    channels_last: bool = False
+    workers: int = 4
+    log_every: int = 100
+    val_every: int = 10_000
+    val_batch_size: int = 1
+    ckpt_every: int = 5_000
+    keep_checkpoints: int = 2
+    init_from: str | None = None
+
+
+@dataclass
+class TrainConfig:
+    """The whole configuration of a training run; see each section's class."""
+
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    train: RunConfig = field(default_factory=RunConfig)
+
+
+_TRUE = {"true", "yes", "on", "1"}
+_FALSE = {"false", "no", "off", "0"}
+_NONE = {"none", "null", "~", ""}
+
+
+def _type_name(tp: Any) -> str:
+    return tp.__name__ if isinstance(tp, type) else str(tp).replace("typing.", "")
+
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    """Convert a YAML value to the field type ``tp``; ConfigError naming ``key`` if it cannot."""
+
+    def fail() -> ConfigError:
+        return ConfigError(f"config key '{key}': expected {_type_name(tp)}, got {value!r}")
+
+    origin, args = get_origin(tp), get_args(tp)
+    if origin in (Union, types.UnionType):
+        members = [a for a in args if a is not type(None)]
+        if type(None) in args and (
+            value is None or (isinstance(value, str) and value.strip().lower() in _NONE)
+        ):
+            return None
+        (member,) = members  # fields are at most "X | None"
+        return _coerce(value, member, key)
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.strip().lower() in _TRUE | _FALSE:
+            return value.strip().lower() in _TRUE
+        raise fail()
+    if tp is int:
+        if isinstance(value, bool):
+            raise fail()
+        if isinstance(value, int):
+            return value
+        try:
+            number = float(value)  # "5e4" (a string to YAML) or 50000.0
+        except (TypeError, ValueError):
+            raise fail() from None
+        if not number.is_integer():
+            raise fail()
+        return int(number)
+    if tp is float:
+        if isinstance(value, bool):
+            raise fail()
+        try:
+            return float(value)  # YAML reads "5e-5" (no dot) as a string
+        except (TypeError, ValueError):
+            raise fail() from None
+    if tp is str:
+        if isinstance(value, (str, int, float)) and not isinstance(value, bool):
+            return str(value)
+        raise fail()
+    if origin in (tuple, list):
+        if not isinstance(value, (list, tuple)):
+            raise fail()
+        if origin is list:
+            return [_coerce(v, args[0], f"{key}[{i}]") for i, v in enumerate(value)]
+        if len(value) != len(args):
+            raise ConfigError(
+                f"config key '{key}': expected {len(args)} values, got {len(value)} ({value!r})"
+            )
+        return tuple(
+            _coerce(v, t, f"{key}[{i}]") for i, (v, t) in enumerate(zip(value, args, strict=True))
+        )
+    raise TypeError(f"unsupported config field type {tp!r} for '{key}'")
+
+
+def _from_mapping(cls: type, data: Any, prefix: str) -> Any:
+    """Build dataclass ``cls`` from a mapping, strictly: unknown keys raise ConfigError."""
+    where = prefix or "the config"
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"'{where}' must be a mapping of keys to values, got {data!r}")
+    hints = get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = [k for k in data if k not in names]
+    if unknown:
+        raise ConfigError(
+            f"unknown config key '{prefix}{unknown[0]}'; valid keys in {where}: {', '.join(names)}"
+        )
+    kwargs = {}
+    for name, value in data.items():
+        tp = hints[name]
+        if dataclasses.is_dataclass(tp):
+            kwargs[name] = _from_mapping(tp, value, f"{prefix}{name}.")
+        else:
+            kwargs[name] = _coerce(value, tp, f"{prefix}{name}")
+    return cls(**kwargs)
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def config_to_dict(cfg: TrainConfig) -> dict[str, dict[str, Any]]:
+    """The configuration as plain YAML-able types (tuples become lists)."""
+    return _plain(dataclasses.asdict(cfg))
+
+
+def config_from_dict(data: dict[str, Any]) -> TrainConfig:
+    """Build and validate a :class:`TrainConfig` from nested mappings (missing keys: defaults)."""
+    cfg = _from_mapping(TrainConfig, data, "")
+    _validate(cfg)
+    return cfg
+
+
+def _apply_override(data: dict[str, Any], override: str) -> None:
+    key, sep, raw = override.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ConfigError(f"override {override!r} is not of the form section.key=value")
+    parts = key.split(".")
+    cls: Any = TrainConfig
+    node = data
+    for depth, part in enumerate(parts):
+        names = [f.name for f in dataclasses.fields(cls)]
+        where = ".".join(parts[:depth]) or "the config"
+        if part not in names:
+            raise ConfigError(
+                f"unknown config key '{key}'; valid keys in {where}: {', '.join(names)}"
+            )
+        tp = get_type_hints(cls)[part]
+        last = depth == len(parts) - 1
+        if dataclasses.is_dataclass(tp) != (not last):
+            kind = "a section" if last else "a value, not a section"
+            raise ConfigError(f"config key '{'.'.join(parts[: depth + 1])}' is {kind}")
+        if last:
+            try:
+                node[part] = yaml.safe_load(raw)
+            except yaml.YAMLError as error:
+                raise ConfigError(
+                    f"override {override!r}: value is not valid YAML ({error})"
+                ) from None
+        else:
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise ConfigError(f"'{'.'.join(parts[: depth + 1])}' must be a mapping")
+            node, cls = child, tp
+
+
+def _presets_dir() -> Any:
+    return resources.files("focused_stereo") / "configs"
+
+
+def available_presets() -> list[str]:
+    """Names of the shipped presets (``load_config`` accepts each)."""
+    return sorted(
+        entry.name.removesuffix(".yaml")
+        for entry in _presets_dir().iterdir()
+        if entry.name.endswith(".yaml")
+    )
+
+
+def preset_path(name: str) -> Path:
+    """Path of the shipped preset ``name``; ConfigError listing the presets if there is none."""
+    if name not in available_presets():
+        raise ConfigError(
+            f"unknown preset '{name}'; available presets: {', '.join(available_presets())} "
+            "(or give the path of a YAML file)"
+        )
+    return Path(str(_presets_dir() / f"{name}.yaml"))
+
+
+def load_config(name_or_path: str | Path, overrides: Sequence[str] = ()) -> TrainConfig:
+    """Read a preset (by name) or a YAML file, apply ``section.key=value`` overrides, validate.
+
+    Args:
+        name_or_path: a name from :func:`available_presets` or the path of a YAML file.
+        overrides: dotted assignments such as ``"loss.gamma=0.5"``; values are parsed as YAML
+            (``[384, 768]``, ``null``, ``true``) and coerced to the field's type.
+
+    Raises:
+        ConfigError: unknown preset, unreadable file, unknown key, bad value.
+    """
+    text = str(name_or_path)
+    path = Path(text)
+    looks_like_path = (
+        isinstance(name_or_path, Path) or text.endswith((".yaml", ".yml")) or "/" in text
+    )
+    if not looks_like_path:
+        path = preset_path(text)
+    if not path.is_file():
+        raise ConfigError(
+            f"config file not found: {path} (presets: {', '.join(available_presets())})"
+        )
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as error:
+        raise ConfigError(f"{path}: not a readable YAML config ({error})".splitlines()[0]) from None
+    if not isinstance(data, dict):
+        raise ConfigError(
+            f"{path}: a config must be a mapping of sections, got {type(data).__name__}"
+        )
+    for override in overrides:
+        _apply_override(data, override)
+    try:
+        return config_from_dict(data)
+    except ConfigError as error:
+        raise ConfigError(f"{path}: {error}") from None
+
+
+def save_config(cfg: TrainConfig, path: Path) -> None:
+    """Write the fully resolved configuration as YAML (``load_config(path)`` reads it back)."""
+    path.write_text(yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
+
+
+def _check(condition: bool, key: str, requirement: str, value: Any) -> None:
+    if not condition:
+        raise ConfigError(f"config key '{key}' must be {requirement}, got {value!r}")
+
+
+def _validate(cfg: TrainConfig) -> None:
+    """Range checks that do not need the registries (names are checked when building)."""
+    data, loss, optim, run = cfg.data, cfg.loss, cfg.optim, cfg.train
+    for key, size in (
+        ("data.crop", data.crop),
+        ("data.val_resize", data.val_resize),
+        ("data.size", data.size),
+    ):
+        _check(size is None or min(size) > 0, key, "positive [height, width]", size)
+    _check(data.holdout >= 0, "data.holdout", ">= 0", data.holdout)
+    _check(
+        data.val_limit is None or data.val_limit > 0,
+        "data.val_limit",
+        "> 0 or null",
+        data.val_limit,
+    )
+    _check(data.length > 0, "data.length", "> 0", data.length)
+    _check(data.val_length > 0, "data.val_length", "> 0", data.val_length)
+    _check(data.max_disparity > 0, "data.max_disparity", "> 0", data.max_disparity)
+    _check(cfg.model.width > 0, "model.width", "> 0", cfg.model.width)
+    _check(
+        cfg.model.max_displacement >= 0,
+        "model.max_displacement",
+        ">= 0",
+        cfg.model.max_displacement,
+    )
+    _check(
+        math.isfinite(loss.gamma) and loss.gamma >= 0, "loss.gamma", "finite and >= 0", loss.gamma
+    )
+    _check(math.isfinite(loss.k) and loss.k >= 0, "loss.k", "finite and >= 0", loss.k)
+    _check(
+        math.isfinite(loss.a) and loss.a > loss.k, "loss.a", f"finite and > loss.k={loss.k}", loss.a
+    )
+    schedule = loss.weight_schedule
+    _check(
+        len(schedule) > 0 and schedule[0][0] == 0,
+        "loss.weight_schedule",
+        "a non-empty list of [step, weights] starting at step 0",
+        schedule,
+    )
+    steps = [step for step, _ in schedule]
+    _check(steps == sorted(set(steps)), "loss.weight_schedule", "in increasing step order", steps)
+    for step, weights in schedule:
+        _check(
+            len(weights) == len(schedule[0][1]),
+            "loss.weight_schedule",
+            "lists of weights of one length",
+            schedule,
+        )
+        _check(
+            all(math.isfinite(w) and w >= 0 for w in weights) and sum(weights) > 0,
+            f"loss.weight_schedule (step {step})",
+            "finite, >= 0 and not all 0",
+            weights,
+        )
+    _check(math.isfinite(optim.lr) and optim.lr > 0, "optim.lr", "finite and > 0", optim.lr)
+    _check(all(0 <= b < 1 for b in optim.betas), "optim.betas", "in [0, 1)", optim.betas)
+    _check(optim.weight_decay >= 0, "optim.weight_decay", ">= 0", optim.weight_decay)
+    _check(
+        math.isfinite(optim.gamma) and optim.gamma > 0, "optim.gamma", "finite and > 0", optim.gamma
+    )
+    _check(
+        optim.milestones == sorted(set(optim.milestones)),
+        "optim.milestones",
+        "increasing",
+        optim.milestones,
+    )
+    _check(run.batch_size > 0, "train.batch_size", "> 0", run.batch_size)
+    _check(run.val_batch_size > 0, "train.val_batch_size", "> 0", run.val_batch_size)
+    _check(run.iterations >= 0, "train.iterations", ">= 0", run.iterations)
+    _check(
+        run.device in ("auto", "cpu", "cuda") or run.device.startswith("cuda:"),
+        "train.device",
+        "'auto', 'cpu', 'cuda' or 'cuda:N'",
+        run.device,
+    )
+    _check(
+        run.amp_dtype in ("bfloat16", "float16"),
+        "train.amp_dtype",
+        "'bfloat16' or 'float16'",
+        run.amp_dtype,
+    )
+    for key, value in (
+        ("workers", run.workers),
+        ("log_every", run.log_every),
+        ("val_every", run.val_every),
+        ("ckpt_every", run.ckpt_every),
+        ("keep_checkpoints", run.keep_checkpoints),
+    ):
+        _check(value >= 0, f"train.{key}", ">= 0", value)

@@ -1,0 +1,25 @@
+"""Errors caused by the user's input, reported by the command line as one line with exit code 2.
+
+Anything else that escapes (a ``RuntimeError`` deep in PyTorch, say) is a bug and keeps its
+traceback. Each message names what was wrong and where (the key, the file, the step).
+"""
+
+
+class UserError(Exception):
+    """Base of every error the command line prints as one line and exits with code 2."""
+
+
+class ConfigError(UserError):
+    """An unknown preset or config key, or a value of the wrong type or out of range."""
+
+
+class CheckpointError(UserError):
+    """A checkpoint that is missing, unreadable, or made for another configuration."""
+
+
+class DatasetError(UserError):
+    """A dataset that cannot be built from the given configuration (e.g. no root given)."""
+
+
+class TrainingError(UserError):
+    """Training cannot continue (e.g. a non-finite loss); the last good checkpoint is kept."""
