@@ -1,0 +1,483 @@
+r"""Functional form of the focused losses and the shared reduction.
+
+For a prediction :math:`f_i`, a target :math:`y_i` and a confidence :math:`c_i \in [0, 1]`, with a
+variance map :math:`b(c)` (:mod:`focused_loss.variance`) and a confidence prior :math:`p(c)`
+(:mod:`focused_loss.priors`), the per-element losses are
+
+.. math::
+
+    \ell^{L_1}_i = \frac{|y_i - f_i|}{b(c_i)} + \log b(c_i) - \log \tilde p(c_i), \qquad
+    \ell^{L_2}_i = \frac{(y_i - f_i)^2}{2\, b(c_i)^2} + \log b(c_i) - \log \tilde p(c_i).
+
+With ``full=True`` the constants :math:`\log 2` (Laplace) or :math:`\tfrac12 \log 2\pi` (Gauss) and
+the prior's :math:`\log Z` are added, so :math:`\ell_i` is the exact negative log-likelihood
+:math:`-\log p(y_i \mid f_i, c_i) - \log p(c_i)`.
+
+Implementation notes, shared by every loss here:
+
+* Elements whose target is NaN or :math:`\pm\infty`, or whose ``mask`` is false / zero, are invalid.
+  Their difference is replaced by zero before any further arithmetic, so they contribute exactly
+  zero to the loss and to every gradient.
+* The elementwise math and its derivatives are fused into one :class:`torch.autograd.Function`
+  that computes the gradients during the forward pass and saves only them: one full-size map per
+  input that needs a gradient (prediction and confidence, so two for training). Its backward is a
+  single multiplication. It is differentiable once: double backward is not supported.
+* Computation runs in at least float32, also under :func:`torch.autocast`; gradients flow back in
+  the inputs' dtypes.
+* Nothing here synchronises with the device unless ``validate_args=True``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import torch
+from torch import Tensor
+from torch.autograd.function import once_differentiable
+
+from .priors import PowerPrior, Prior
+from .priors import resolve as resolve_prior
+from .variance import LinearVariance, VarianceMap
+from .variance import resolve as resolve_variance
+
+__all__ = ["focused_l1_loss", "focused_l2_loss", "masked_l1_loss", "reduce_loss"]
+
+Reduction = Literal["mean", "sum", "none"]
+_REDUCTIONS = ("mean", "sum", "none")
+_LOG_2 = math.log(2.0)
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+def reduce_loss(
+    loss: Tensor,
+    weight: Tensor | None = None,
+    reduction: Reduction = "mean",
+    *,
+    weighted: bool = False,
+) -> Tensor:
+    r"""Reduce a per-element loss, counting only the elements that carry weight.
+
+    .. math::
+
+        \text{mean} = \frac{\sum_i w_i \ell_i}{\sum_i w_i}, \qquad
+        \text{sum} = \sum_i w_i \ell_i, \qquad \text{none} = (w_i \ell_i)_i.
+
+    When every weight is zero (an empty mask) "mean" returns 0 with zero, finite gradients rather
+    than :math:`0/0`. No host synchronisation happens.
+
+    Args:
+        loss: per-element loss.
+        weight: bool mask or non-negative float weights broadcastable to ``loss``;
+            ``None`` weighs every element 1. In the denominator of "mean" a weight counts once per
+            element of ``loss`` it broadcasts to.
+        reduction: ``"mean"``, ``"sum"`` or ``"none"``.
+        weighted: ``True`` if ``loss`` already includes the factor ``weight`` (the fused losses
+            multiply it in), so that ``weight`` is used only to normalise the mean.
+
+    Shape:
+        - loss: :math:`(*)`; weight: broadcastable to :math:`(*)`.
+        - output: scalar for "mean" and "sum", :math:`(*)` for "none".
+
+    Example:
+        >>> import torch
+        >>> from focused_loss.functional import reduce_loss
+        >>> loss = torch.tensor([1.0, 2.0, 3.0, 4.0])
+        >>> reduce_loss(loss, torch.tensor([True, True, False, False]))
+        tensor(1.5000)
+        >>> reduce_loss(loss, torch.zeros(4, dtype=torch.bool))
+        tensor(0.)
+    """
+    if reduction not in _REDUCTIONS:
+        raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
+    if weight is not None and not weighted:
+        loss = loss * weight
+    if reduction == "none":
+        return loss
+    total = loss.sum()
+    if reduction == "sum":
+        return total
+    if weight is None:
+        return total / max(loss.numel(), 1)
+    count = weight.sum(dtype=total.dtype) * (loss.numel() // max(weight.numel(), 1))
+    # An empty mask gives 0 / 1 = 0 instead of 0 / 0, without a data-dependent branch.
+    return total / torch.where(count > 0, count, torch.ones_like(count))
+
+
+def focused_l1_loss(
+    pred: Tensor,
+    target: Tensor,
+    confidence: Tensor | None = None,
+    *,
+    logits: Tensor | None = None,
+    mask: Tensor | None = None,
+    variance: str | VarianceMap | None = None,
+    prior: str | Prior | None = None,
+    reduction: Reduction = "mean",
+    full: bool = False,
+    validate_args: bool = False,
+) -> Tensor:
+    r"""Focused L1 (Laplacian) loss, eq. (12) of Xiao, Sun & Yang.
+
+    .. math::
+
+        \ell_i = \frac{|y_i - f_i|}{b(c_i)} + \log b(c_i) - \log \tilde p(c_i)
+                 \;\big[+ \log 2 + \log Z\big]_{\text{full}}
+
+    reduced over the valid elements by :func:`reduce_loss`.
+
+    Args:
+        pred: prediction :math:`f`.
+        target: target :math:`y`; NaN and :math:`\pm\infty` entries are treated as invalid.
+        confidence: :math:`c \in [0, 1]`, broadcastable to ``pred`` (one confidence per pixel of
+            a multi-channel target works). Inside the prior's logarithms it is clamped to
+            :math:`[\epsilon, 1 - \epsilon]` (:math:`\epsilon` the dtype's machine epsilon), so
+            :math:`c = 0` and :math:`c = 1` give finite values and gradients; pass ``logits`` for
+            the exact value.
+        logits: :math:`\ell` with :math:`c = \sigma(\ell)`, the numerically preferred input; give
+            exactly one of ``confidence`` and ``logits``.
+        mask: bool validity mask or non-negative float weights, broadcastable to ``pred``; treated
+            as a constant (no gradient).
+        variance: variance map or its name; default ``LinearVariance(k=4, a=5)``.
+        prior: confidence prior or its name; default ``PowerPrior(gamma=1)``.
+        reduction: ``"mean"`` (over valid elements), ``"sum"`` or ``"none"`` (0 at invalid
+            elements).
+        full: add :math:`\log 2` and the prior's :math:`\log Z`, making the value an exact
+            negative log-likelihood.
+        validate_args: also check values (confidence in :math:`[0, 1]`, finite logits,
+            non-negative weights), which synchronises with the device.
+
+    Shape:
+        - pred, target: :math:`(*)`, the same shape.
+        - confidence or logits, mask: broadcastable to :math:`(*)`.
+        - output: scalar, or :math:`(*)` for ``reduction="none"``.
+
+    Raises:
+        ValueError: for shape mismatches, for giving both or neither of ``confidence`` and
+            ``logits``, for an unknown reduction, and (with ``validate_args``) for bad values.
+
+    Example:
+        >>> import torch
+        >>> import focused_loss.functional as FF
+        >>> pred = torch.tensor([1.0, 2.0]); target = torch.tensor([1.0, 12.0])
+        >>> FF.focused_l1_loss(pred, target, torch.tensor([1.0, 0.0]), prior="uniform",
+        ...                    reduction="none")
+        tensor([0.0000, 3.6094])
+    """
+    return _focused(
+        _L1, pred, target, confidence, logits, mask,
+        variance, prior, reduction, full, validate_args, "focused_l1_loss",
+    )
+
+
+def focused_l2_loss(
+    pred: Tensor,
+    target: Tensor,
+    confidence: Tensor | None = None,
+    *,
+    logits: Tensor | None = None,
+    mask: Tensor | None = None,
+    variance: str | VarianceMap | None = None,
+    prior: str | Prior | None = None,
+    reduction: Reduction = "mean",
+    full: bool = False,
+    validate_args: bool = False,
+) -> Tensor:
+    r"""Focused L2 (Gaussian) loss; :math:`b(c)` is the standard deviation.
+
+    .. math::
+
+        \ell_i = \frac{(y_i - f_i)^2}{2\, b(c_i)^2} + \log b(c_i) - \log \tilde p(c_i)
+                 \;\big[+ \tfrac12 \log 2\pi + \log Z\big]_{\text{full}}
+
+    reduced over the valid elements by :func:`reduce_loss`. With :math:`b \equiv 1` and a uniform
+    prior this is half the squared error.
+
+    Args:
+        pred, target, confidence, logits, mask, variance, prior, reduction, validate_args:
+            as in :func:`focused_l1_loss`.
+        full: add :math:`\tfrac12 \log 2\pi` and the prior's :math:`\log Z`; the value then equals
+            ``nn.GaussianNLLLoss(full=True)`` with ``var = b(c)**2`` plus the prior's
+            :math:`-\log p(c)`.
+
+    Shape:
+        As in :func:`focused_l1_loss`.
+
+    Example:
+        >>> import torch
+        >>> import focused_loss.functional as FF
+        >>> FF.focused_l2_loss(torch.tensor([0.0]), torch.tensor([2.0]), torch.tensor([1.0]),
+        ...                    prior="uniform")
+        tensor(2.)
+    """
+    return _focused(
+        _L2, pred, target, confidence, logits, mask,
+        variance, prior, reduction, full, validate_args, "focused_l2_loss",
+    )
+
+
+def masked_l1_loss(
+    pred: Tensor,
+    target: Tensor,
+    confidence: Tensor | None = None,
+    *,
+    logits: Tensor | None = None,
+    mask: Tensor | None = None,
+    reduction: Reduction = "mean",
+    validate_args: bool = False,
+) -> Tensor:
+    r"""Plain L1 loss :math:`|y_i - f_i|` over valid elements, with the focused losses' signature.
+
+    It is the no-confidence baseline: non-finite targets and masked elements are excluded exactly
+    as in :func:`focused_l1_loss`, so a model trained with either sees the same pixels.
+
+    Args:
+        pred, target, mask, reduction, validate_args: as in :func:`focused_l1_loss`.
+        confidence, logits: must be ``None``; they exist so that the call matches the focused
+            losses (e.g. inside :class:`~focused_loss.MultiScaleLoss`).
+
+    Raises:
+        ValueError: if ``confidence`` or ``logits`` is given, and for shape mismatches.
+
+    Example:
+        >>> import torch
+        >>> import focused_loss.functional as FF
+        >>> FF.masked_l1_loss(torch.zeros(3), torch.tensor([1.0, float("nan"), 3.0]))
+        tensor(2.)
+    """
+    if confidence is not None or logits is not None:
+        raise ValueError("masked_l1_loss takes no confidence or logits; pass None")
+    return _focused(
+        _PLAIN_L1, pred, target, None, None, mask,
+        None, None, reduction, False, validate_args, "masked_l1_loss",
+    )
+
+
+# Loss kinds for the fused kernel.
+_L1, _L2, _PLAIN_L1 = "l1", "l2", "plain_l1"
+
+
+def _focused(
+    kind: str,
+    pred: Tensor,
+    target: Tensor,
+    confidence: Tensor | None,
+    logits: Tensor | None,
+    mask: Tensor | None,
+    variance: str | VarianceMap | None,
+    prior: str | Prior | None,
+    reduction: str,
+    full: bool,
+    validate_args: bool,
+    name: str,
+) -> Tensor:
+    if reduction not in _REDUCTIONS:
+        raise ValueError(f"{name}: reduction must be one of {_REDUCTIONS}, got {reduction!r}")
+    source = _check_inputs(name, kind, pred, target, confidence, logits, mask)
+    if validate_args:
+        _validate_values(name, confidence, logits, mask)
+    variance_map = LinearVariance() if variance is None else resolve_variance(variance)
+    prior_obj = PowerPrior() if prior is None else resolve_prior(prior)
+
+    dtype = torch.promote_types(pred.dtype, target.dtype)
+    if source is not None:
+        dtype = torch.promote_types(dtype, source.dtype)
+    dtype = torch.promote_types(dtype, torch.float32)
+
+    # Invalid = non-finite target or masked out. A bool mask stays bool (cheapest multiply).
+    weight = torch.isfinite(target)
+    if mask is not None:
+        weight = weight & mask if mask.dtype == torch.bool else weight * mask.to(dtype)
+
+    loss = _FusedFocusedLoss.apply(
+        pred.to(dtype),
+        target.to(dtype),
+        None if source is None else source.to(dtype),
+        weight,
+        _KernelSpec(kind, variance_map, prior_obj, logits is not None, full),
+    )
+    return reduce_loss(loss, weight, reduction, weighted=True)
+
+
+class _KernelSpec:
+    """Static description of one fused loss evaluation."""
+
+    __slots__ = ("kind", "variance", "prior", "from_logits", "full")
+
+    def __init__(
+        self, kind: str, variance: VarianceMap, prior: Prior, from_logits: bool, full: bool
+    ) -> None:
+        self.kind = kind
+        self.variance = variance
+        self.prior = prior
+        self.from_logits = from_logits
+        self.full = full
+
+
+class _FusedFocusedLoss(torch.autograd.Function):
+    """Weighted per-element loss whose gradients are computed in the forward pass.
+
+    Every term is elementwise, so d loss_i / d input_i is known once the forward math is done;
+    saving those derivatives (one map per differentiable input) is cheaper in time and memory than
+    saving the intermediates autograd would keep.
+    """
+
+    @staticmethod
+    def forward(ctx, pred, target, source, weight, spec):
+        with torch.autocast(device_type=pred.device.type, enabled=False):
+            loss, grad_pred, grad_source = _fused_forward(
+                pred, target, source, weight, spec,
+                need_pred=ctx.needs_input_grad[0] or ctx.needs_input_grad[1],
+                need_source=source is not None and ctx.needs_input_grad[2],
+            )
+        ctx.source_shape = None if source is None else source.shape
+        ctx.pred_shape = pred.shape
+        ctx.save_for_backward(grad_pred, grad_source)
+        return loss
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out):
+        grad_pred, grad_source = ctx.saved_tensors
+        g_pred = g_target = g_source = None
+        if grad_pred is not None:
+            g = grad_out * grad_pred
+            if ctx.needs_input_grad[0]:
+                g_pred = g.sum_to_size(ctx.pred_shape)
+            if ctx.needs_input_grad[1]:
+                g_target = g.neg().sum_to_size(ctx.pred_shape)
+        if grad_source is not None:
+            g_source = (grad_out * grad_source).sum_to_size(ctx.source_shape)
+        return g_pred, g_target, g_source, None, None
+
+
+def _fused_forward(
+    pred: Tensor,
+    target: Tensor,
+    source: Tensor | None,
+    weight: Tensor,
+    spec: _KernelSpec,
+    *,
+    need_pred: bool,
+    need_source: bool,
+) -> tuple[Tensor, Tensor | None, Tensor | None]:
+    diff = torch.sub(pred, target)
+    # Sanitise invalid targets before any other arithmetic: their difference becomes 0.
+    diff.nan_to_num_(nan=0.0, posinf=0.0, neginf=0.0)
+    squared = spec.kind == _L2
+
+    if spec.kind == _PLAIN_L1:
+        grad_pred = torch.sign(diff).mul_(weight) if need_pred else None
+        return diff.abs_().mul_(weight), grad_pred, None
+
+    if spec.from_logits:
+        logits = source
+        confidence = torch.sigmoid(logits)
+        prior_c = confidence
+    else:
+        logits = None
+        confidence = source
+        eps = torch.finfo(source.dtype).eps
+        prior_c = source.clamp(eps, 1.0 - eps)
+
+    log_b = spec.variance.log_b(confidence)
+    # scale = 1/b (Laplace) or 1/(2 b^2) (Gauss); power = d log(scale) / d log(1/b)
+    power = 2.0 if squared else 1.0
+    scale = torch.mul(log_b, -power).exp_()
+    if squared:
+        scale.mul_(0.5)
+    residual = diff.square() if squared else diff.abs()  # rho(y - f)
+
+    data_term = residual * scale
+    loss = data_term + log_b
+    loss.add_(spec.prior.neg_log_prob(prior_c, logits=logits))
+    if spec.full:
+        const = _HALF_LOG_2PI if squared else _LOG_2
+        loss.add_(const + spec.prior.log_normalizer)
+    loss.mul_(weight)
+
+    grad_pred = None
+    if need_pred:
+        # d/df: -rho'(y - f) * scale; rho' = sign (L1) or 2 (y - f) (L2), here in terms of f - y.
+        grad_pred = (diff.mul_(2.0) if squared else diff.sign_()).mul_(scale).mul_(weight)
+
+    grad_source = None
+    if need_source:
+        # d loss / dc = d log b / dc * (1 - power * rho * scale)
+        grad_c = data_term.mul_(-power).add_(1.0).mul_(spec.variance.grad_log_b(confidence))
+        if logits is not None:
+            # dc/dl = c (1 - c), with 1 - c = sigmoid(-l) for accuracy near c = 1
+            grad_c.mul_(confidence).mul_(torch.sigmoid(-logits))
+        grad_source = grad_c.add_(spec.prior.grad_neg_log_prob(prior_c, logits=logits))
+        grad_source.mul_(weight)
+    return loss, grad_pred, grad_source
+
+
+def _shape_error(name: str, arg: str, shape: torch.Size, pred_shape: torch.Size) -> ValueError:
+    return ValueError(
+        f"{name}: {arg} of shape {tuple(shape)} is not broadcastable to pred of shape "
+        f"{tuple(pred_shape)}"
+    )
+
+
+def _check_broadcast(name: str, arg: str, tensor: Tensor, pred: Tensor) -> None:
+    try:
+        shape = torch.broadcast_shapes(tensor.shape, pred.shape)
+    except RuntimeError:
+        raise _shape_error(name, arg, tensor.shape, pred.shape) from None
+    if shape != pred.shape:
+        raise _shape_error(name, arg, tensor.shape, pred.shape)
+
+
+def _check_inputs(
+    name: str,
+    kind: str,
+    pred: Tensor,
+    target: Tensor,
+    confidence: Tensor | None,
+    logits: Tensor | None,
+    mask: Tensor | None,
+) -> Tensor | None:
+    """Shape and type checks (free: no device synchronisation). Returns confidence or logits."""
+    if not isinstance(pred, Tensor) or not pred.is_floating_point():
+        raise ValueError(f"{name}: pred must be a floating-point tensor")
+    if not isinstance(target, Tensor):
+        raise ValueError(f"{name}: target must be a tensor")
+    if target.shape != pred.shape:
+        raise ValueError(
+            f"{name}: target of shape {tuple(target.shape)} does not match pred of shape "
+            f"{tuple(pred.shape)}"
+        )
+    if kind == _PLAIN_L1:
+        source = None
+    elif (confidence is None) == (logits is None):
+        given = "both" if confidence is not None else "neither"
+        raise ValueError(f"{name}: pass exactly one of confidence and logits, got {given}")
+    else:
+        arg, source = ("confidence", confidence) if confidence is not None else ("logits", logits)
+        if not isinstance(source, Tensor) or not source.is_floating_point():
+            raise ValueError(f"{name}: {arg} must be a floating-point tensor")
+        _check_broadcast(name, arg, source, pred)
+    if mask is not None:
+        if not isinstance(mask, Tensor):
+            raise ValueError(f"{name}: mask must be a bool or floating-point tensor")
+        if mask.dtype != torch.bool and not mask.is_floating_point():
+            raise ValueError(f"{name}: mask must be bool or floating point, got {mask.dtype}")
+        _check_broadcast(name, "mask", mask, pred)
+    return source
+
+
+def _validate_values(
+    name: str, confidence: Tensor | None, logits: Tensor | None, mask: Tensor | None
+) -> None:
+    """Value checks; each synchronises with the device, hence opt-in."""
+    if confidence is not None and not bool(((confidence >= 0) & (confidence <= 1)).all()):
+        lo, hi = confidence.min().item(), confidence.max().item()
+        raise ValueError(
+            f"{name}: confidence of shape {tuple(confidence.shape)} must lie in [0, 1], "
+            f"found values in [{lo}, {hi}]"
+        )
+    if logits is not None and not bool(torch.isfinite(logits).all()):
+        raise ValueError(f"{name}: logits of shape {tuple(logits.shape)} contain NaN or inf")
+    if mask is not None and mask.is_floating_point() and not bool((mask >= 0).all()):
+        raise ValueError(f"{name}: mask of shape {tuple(mask.shape)} has negative weights")

@@ -1,0 +1,192 @@
+"""Deep supervision of a multi-scale network with one full-resolution target."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+__all__ = ["MultiScaleLoss", "downsample_target"]
+
+LossFn = Callable[..., Tensor]
+
+
+def downsample_target(
+    target: Tensor,
+    mask: Tensor | None,
+    size: tuple[int, int],
+    *,
+    divide_by_scale: bool = False,
+) -> tuple[Tensor, Tensor]:
+    r"""Valid-only downsampling of a sparse target to ``size``.
+
+    The output grid is laid over the input as in :func:`torch.nn.functional.adaptive_avg_pool2d`:
+    output cell :math:`(i, j)` covers input rows :math:`\lfloor iH/h \rfloor` to
+    :math:`\lceil (i+1)H/h \rceil - 1` (likewise for columns), which for an exact divisor is the
+    plain :math:`H/h \times W/w` block and otherwise a block of :math:`\lfloor H/h \rfloor` or
+    :math:`\lceil H/h \rceil` rows. Within a cell
+
+    .. math::
+
+        y^{\text{coarse}} = \frac{\sum_{p} w_p\, y_p}{\sum_{p} w_p}, \qquad
+        w^{\text{coarse}} = \max_p w_p,
+
+    where :math:`w_p` is 0 for invalid pixels (masked out, NaN or :math:`\pm\infty`; their values
+    are replaced by 0 before any arithmetic, so they never reach a coarse target). For a bool mask
+    the coarse mask is therefore "any valid pixel in the cell"; cells without one get target 0 and
+    mask ``False``.
+
+    Args:
+        target: full-resolution target.
+        mask: bool mask or non-negative float weights broadcastable to ``target``, or ``None``.
+        size: output ``(h, w)``.
+        divide_by_scale: divide the coarse target by the width ratio :math:`W / w`, for targets
+            measured in pixels of their own resolution. The default keeps the values, for models
+            that predict disparity in input-resolution pixels at every scale.
+
+    Shape:
+        - target: :math:`(B, C, H, W)`; mask: broadcastable to it.
+        - output: target :math:`(B, C, h, w)` and mask :math:`(B, C', h, w)` with :math:`C'` the
+          mask's channel count (bool if ``mask`` is bool or ``None``).
+
+    Example:
+        >>> import torch
+        >>> from focused_loss.multiscale import downsample_target
+        >>> y = torch.tensor([[[[1.0, float("nan")], [3.0, 5.0]]]])
+        >>> coarse, valid = downsample_target(y, None, (1, 1))
+        >>> coarse, valid
+        (tensor([[[[3.]]]]), tensor([[[[True]]]]))
+    """
+    if target.dim() != 4:
+        raise ValueError(f"target must have shape (B, C, H, W), got {tuple(target.shape)}")
+    finite = torch.isfinite(target)
+    if mask is None:
+        weight = finite.to(target.dtype)
+    elif mask.dtype == torch.bool:
+        weight = (finite & mask).to(target.dtype)
+    else:
+        weight = torch.where(finite, mask.to(target.dtype), 0.0)
+    clean = torch.where(weight > 0, target, 0.0)
+    if tuple(target.shape[-2:]) == tuple(size):
+        coarse_weight = weight
+        coarse = clean
+    else:
+        numerator = F.adaptive_avg_pool2d(clean * weight, size)
+        denominator = F.adaptive_avg_pool2d(weight, size)
+        coarse = numerator / torch.where(denominator > 0, denominator, 1.0)
+        coarse_weight = F.adaptive_max_pool2d(weight, size)
+        if divide_by_scale:
+            coarse = coarse * (size[1] / target.shape[-1])
+    if mask is None or mask.dtype == torch.bool:
+        return coarse, coarse_weight > 0
+    return coarse, coarse_weight
+
+
+class MultiScaleLoss(nn.Module):
+    r"""Weighted sum of one loss over the scales of a multi-scale prediction.
+
+    .. math::
+
+        \mathcal{L} = \sum_s w_s\, \mathcal{L}\big(f_s, y_s, c_s; m_s\big)
+
+    where :math:`f_s` and :math:`c_s` are the network's outputs at scale :math:`s` (finest first)
+    and :math:`(y_s, m_s)` is the full-resolution target and mask downsampled to the spatial size
+    of :math:`f_s` by :func:`downsample_target` (valid pixels only; sizes need not divide the
+    full resolution). Coarse targets are **not** divided by the scale unless
+    ``divide_by_scale=True``.
+
+    Args:
+        loss: any callable with the call ``(pred, target, confidence=None, *, logits=None,
+            mask=None)`` returning a scalar, e.g. :class:`~focused_loss.FocusedL1` or
+            :class:`~focused_loss.MaskedL1`.
+        weights: one weight per scale, finest first. Reassign :attr:`weights` at any time (for a
+            weight schedule); the new sequence must have the same length.
+        divide_by_scale: divide coarse targets by the width ratio (see :func:`downsample_target`).
+
+    Call:
+        ``ms(preds, target, confidences=None, *, logits=None, mask=None)``: ``preds`` a sequence
+        of :math:`(B, C, h_s, w_s)` tensors; ``confidences`` or ``logits`` ``None`` or a sequence
+        of tensors broadcastable to each scale's prediction; ``target`` :math:`(B, C, H, W)`;
+        ``mask`` broadcastable to ``target``.
+
+    Example:
+        >>> import torch
+        >>> from focused_loss import FocusedL1, MultiScaleLoss
+        >>> ms = MultiScaleLoss(FocusedL1(), weights=[1.0, 0.5])
+        >>> preds = [torch.zeros(1, 1, 8, 8), torch.zeros(1, 1, 4, 4)]
+        >>> logits = [torch.zeros(1, 1, 8, 8), torch.zeros(1, 1, 4, 4)]
+        >>> target = torch.ones(1, 1, 8, 8)
+        >>> loss = ms(preds, target, logits=logits, mask=target > 0)
+        >>> round(loss.item(), 4)  # 1.5 * (1/3 + log 3 + log 2)
+        3.1876
+    """
+
+    def __init__(
+        self, loss: LossFn, weights: Sequence[float], *, divide_by_scale: bool = False
+    ) -> None:
+        super().__init__()
+        self.loss = loss
+        self._weights = self._check_weights(weights, None)
+        self.divide_by_scale = divide_by_scale
+
+    @property
+    def weights(self) -> tuple[float, ...]:
+        """Per-scale weights, finest first."""
+        return self._weights
+
+    @weights.setter
+    def weights(self, weights: Sequence[float]) -> None:
+        self._weights = self._check_weights(weights, len(self._weights))
+
+    @staticmethod
+    def _check_weights(weights: Sequence[float], expected: int | None) -> tuple[float, ...]:
+        values = tuple(float(w) for w in weights)
+        if not values:
+            raise ValueError("weights must name at least one scale")
+        if expected is not None and len(values) != expected:
+            raise ValueError(f"weights must have {expected} entries, got {len(values)}")
+        if any(not w >= 0 for w in values):
+            raise ValueError(f"weights must be non-negative, got {values}")
+        return values
+
+    def forward(
+        self,
+        preds: Sequence[Tensor],
+        target: Tensor,
+        confidences: Sequence[Tensor] | None = None,
+        *,
+        logits: Sequence[Tensor] | None = None,
+        mask: Tensor | None = None,
+    ) -> Tensor:
+        n = len(self._weights)
+        if len(preds) != n:
+            raise ValueError(f"preds has {len(preds)} scales but weights has {n}")
+        for arg, seq in (("confidences", confidences), ("logits", logits)):
+            if seq is not None and len(seq) != n:
+                raise ValueError(f"{arg} has {len(seq)} scales but weights has {n}")
+        total = None
+        with torch.no_grad():
+            pyramid = {}
+            for pred in preds:
+                size = (pred.shape[-2], pred.shape[-1])
+                if size not in pyramid:
+                    pyramid[size] = downsample_target(
+                        target, mask, size, divide_by_scale=self.divide_by_scale
+                    )
+        for s, (weight, pred) in enumerate(zip(self._weights, preds, strict=True)):
+            coarse_target, coarse_mask = pyramid[(pred.shape[-2], pred.shape[-1])]
+            value = self.loss(
+                pred,
+                coarse_target,
+                None if confidences is None else confidences[s],
+                logits=None if logits is None else logits[s],
+                mask=coarse_mask,
+            )
+            term = weight * value
+            total = term if total is None else total + term
+        return total
+
+    def extra_repr(self) -> str:
+        return f"weights={self._weights}, divide_by_scale={self.divide_by_scale}"

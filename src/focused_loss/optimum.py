@@ -1,0 +1,136 @@
+r"""The confidence that minimises the focused L1 loss for a given error (section 3.4 of the paper).
+
+For an absolute error :math:`e \ge 0` the per-element focused L1 loss as a function of confidence is
+
+.. math::
+
+    \ell(c) = \frac{e}{b(c)} + \log b(c) - \log \tilde p(c), \qquad c \in [0, 1].
+
+A network trained to convergence sets each pixel's confidence to :math:`c^* = \arg\min \ell`, which
+makes :math:`c^*(e)` the reference for reading learned confidence maps.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from .priors import PowerPrior, Prior
+from .priors import resolve as resolve_prior
+from .variance import LinearVariance, VarianceMap
+from .variance import resolve as resolve_variance
+
+__all__ = ["optimal_confidence"]
+
+_GRID_POINTS = 129
+_GOLDEN_STEPS = 40
+_INV_PHI = (math.sqrt(5.0) - 1.0) / 2.0
+
+
+def optimal_confidence(
+    error: Tensor,
+    *,
+    variance: str | VarianceMap = "linear",
+    prior: str | Prior = "power",
+) -> Tensor:
+    r"""Elementwise :math:`c^*(e) = \arg\min_{c \in [0,1]} e/b(c) + \log b(c) - \log \tilde p(c)`.
+
+    For ``LinearVariance`` with ``PowerPrior`` (including ``UniformPrior``), setting
+    :math:`d\ell/dc = 0` and multiplying by :math:`c\, b(c)^2` gives the quadratic
+
+    .. math::
+
+        k^2 (1 - \gamma)\, c^2 + k\,(e - a + 2 \gamma a)\, c - \gamma a^2 = 0,
+
+    and :math:`c^*` is whichever of its roots in :math:`[0, 1]` and the endpoints :math:`0, 1` has
+    the lowest loss. For any other map or prior a vectorised numeric search is used: the loss is
+    evaluated on a grid of 129 points spanning :math:`[0, 1]` (endpoints included), then the best
+    grid interval is refined by 40 golden-section steps and the refined point is kept only if it
+    beats the best grid point. The result is a global minimiser on :math:`[0, 1]` up to the
+    resolution at which the dtype can still tell loss values apart near a smooth minimum (about
+    :math:`\sqrt{\epsilon}`, i.e. :math:`3 \cdot 10^{-4}` in :math:`c` for float32), unless two
+    separate minima lie within one grid cell of each other. The search holds
+    129 values per element in memory.
+
+    Args:
+        error: absolute errors :math:`e \ge 0` (negative values are treated as :math:`|e|`).
+        variance: variance map or its name (default ``LinearVariance(k=4.0, a=5.0)``).
+        prior: confidence prior or its name (default ``PowerPrior(gamma=1.0)``).
+
+    Returns:
+        Tensor of the shape of ``error`` (at least float32), without gradient.
+
+    Example:
+        >>> import torch
+        >>> from focused_loss import LinearVariance, PowerPrior, optimal_confidence
+        >>> e = torch.tensor([10.0, 0.1])
+        >>> optimal_confidence(e, variance=LinearVariance(k=4.0, a=5.0), prior=PowerPrior(0.0))
+        tensor([0., 1.])
+        >>> optimal_confidence(e[:1], variance=LinearVariance(k=4.0, a=5.0), prior=PowerPrior(1.0))
+        tensor([0.4167])
+    """
+    variance_map = resolve_variance(variance)
+    prior_obj = resolve_prior(prior)
+    dtype = torch.promote_types(error.dtype, torch.float32)
+    e = error.detach().to(dtype).abs()
+    with torch.no_grad():
+        if type(variance_map) is LinearVariance and isinstance(prior_obj, PowerPrior):
+            return _closed_form(e, variance_map, prior_obj.gamma)
+        return _numeric(e, variance_map, prior_obj)
+
+
+def _loss(e: Tensor, c: Tensor, variance: VarianceMap, prior: Prior) -> Tensor:
+    """Per-element focused L1 loss at the exact confidence ``c`` (inf where the prior is 0)."""
+    return e / variance(c) + variance.log_b(c) + prior.neg_log_prob(c)
+
+
+def _best_of(e: Tensor, candidates: Tensor, variance: VarianceMap, prior: Prior) -> Tensor:
+    """Pick, along the last dim, the candidate with the lowest loss; NaN candidates never win."""
+    values = _loss(e.unsqueeze(-1), candidates, variance, prior)
+    values = torch.where(torch.isnan(values), torch.full_like(values, math.inf), values)
+    index = values.argmin(dim=-1, keepdim=True)
+    return candidates.expand_as(values).gather(-1, index).squeeze(-1)
+
+
+def _closed_form(e: Tensor, variance: LinearVariance, gamma: float) -> Tensor:
+    k, a = variance.k, variance.a
+    qa = k * k * (1.0 - gamma)
+    qb = k * (e - a + 2.0 * gamma * a)
+    qc = -gamma * a * a
+    if qa == 0.0:  # gamma = 1: the quadratic is linear, qb > 0 there since e >= 0 and a > 0
+        roots = (-qc / qb).unsqueeze(-1)
+    else:
+        sqrt_disc = torch.sqrt(qb * qb - 4.0 * qa * qc)  # NaN for complex roots: never chosen
+        roots = torch.stack(((-qb + sqrt_disc) / (2.0 * qa), (-qb - sqrt_disc) / (2.0 * qa)), -1)
+    inside = (roots >= 0) & (roots <= 1)
+    roots = torch.where(inside, roots, torch.full_like(roots, math.nan))
+    ends = torch.tensor([0.0, 1.0], dtype=e.dtype, device=e.device).expand(*e.shape, 2)
+    candidates = torch.cat((ends, roots), dim=-1)
+    return _best_of(e, candidates, variance, PowerPrior(gamma))
+
+
+def _numeric(e: Tensor, variance: VarianceMap, prior: Prior) -> Tensor:
+    grid = torch.linspace(0.0, 1.0, _GRID_POINTS, dtype=e.dtype, device=e.device)
+    values = _loss(e.unsqueeze(-1), grid, variance, prior)
+    values = torch.where(torch.isnan(values), torch.full_like(values, math.inf), values)
+    best = values.argmin(dim=-1)
+    step = 1.0 / (_GRID_POINTS - 1)
+    lo = (best.to(e.dtype) * step - step).clamp(0.0, 1.0)
+    hi = (best.to(e.dtype) * step + step).clamp(0.0, 1.0)
+    x1 = hi - _INV_PHI * (hi - lo)
+    x2 = lo + _INV_PHI * (hi - lo)
+    f1, f2 = _loss(e, x1, variance, prior), _loss(e, x2, variance, prior)
+    for _ in range(_GOLDEN_STEPS):
+        left = f1 < f2  # the minimum lies in [lo, x2], else in [x1, hi]
+        lo, hi = torch.where(left, lo, x1), torch.where(left, x2, hi)
+        kept_x, kept_f = torch.where(left, x1, x2), torch.where(left, f1, f2)
+        new_x = torch.where(left, hi - _INV_PHI * (hi - lo), lo + _INV_PHI * (hi - lo))
+        new_f = _loss(e, new_x, variance, prior)
+        x1, f1 = torch.where(left, new_x, kept_x), torch.where(left, new_f, kept_f)
+        x2, f2 = torch.where(left, kept_x, new_x), torch.where(left, kept_f, new_f)
+    refined = 0.5 * (lo + hi)
+    grid_best = grid[best]
+    candidates = torch.stack((grid_best, refined), dim=-1)
+    return _best_of(e, candidates, variance, prior)

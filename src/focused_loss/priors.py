@@ -1,0 +1,218 @@
+r"""Confidence priors :math:`p(c)` on :math:`[0, 1]`.
+
+The focused losses add :math:`-\log p(c)` per element. A prior needs two things:
+
+* :meth:`Prior.neg_log_prob` - :math:`-\log p(c)` up to the normalising constant, computed from the
+  logits :math:`\ell` with :math:`\log c = \operatorname{logsigmoid}(\ell)` and
+  :math:`\log(1 - c) = \operatorname{logsigmoid}(-\ell)` when they are given (finite for any finite
+  logit, where :math:`\log(\operatorname{sigmoid}(\ell))` underflows to :math:`-\infty`);
+* :attr:`Prior.log_normalizer` - :math:`\log Z` with :math:`p(c) = \tilde p(c) / Z`, added by
+  ``full=True`` so that the loss is an exact negative log-likelihood.
+
+Write your own prior by subclassing :class:`Prior`; :meth:`Prior.grad_neg_log_prob` has a generic
+autograd default that built-in priors replace with closed forms.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+
+import torch
+from torch import Tensor
+
+from ._registry import Registry
+
+__all__ = [
+    "BetaPrior",
+    "PowerPrior",
+    "Prior",
+    "UniformPrior",
+    "available",
+    "get",
+    "resolve",
+]
+
+
+class Prior(ABC):
+    """Interface of a confidence prior, applied elementwise."""
+
+    @abstractmethod
+    def neg_log_prob(self, confidence: Tensor, *, logits: Tensor | None = None) -> Tensor:
+        r"""Unnormalised :math:`-\log \tilde p(c)`.
+
+        Args:
+            confidence: :math:`c \in [0, 1]`; ignored for the value when ``logits`` is given
+                (then ``confidence == sigmoid(logits)``).
+            logits: optional :math:`\ell` with :math:`c = \sigma(\ell)`, for stable logs.
+        """
+
+    @property
+    @abstractmethod
+    def log_normalizer(self) -> float:
+        r""":math:`\log Z`, with :math:`\tilde p(c) = Z\, p(c)`, so that
+        :math:`-\log p(c) = -\log \tilde p(c) + \log Z`."""
+
+    def grad_neg_log_prob(self, confidence: Tensor, *, logits: Tensor | None = None) -> Tensor:
+        """Derivative of :meth:`neg_log_prob` with respect to ``logits`` if they are given, else
+        with respect to ``confidence``.
+
+        The default uses autograd; built-in priors override it with the closed form.
+        """
+        with torch.enable_grad():
+            if logits is None:
+                c = confidence.detach().requires_grad_(True)
+                (grad,) = torch.autograd.grad(self.neg_log_prob(c).sum(), c)
+            else:
+                z = logits.detach().requires_grad_(True)
+                value = self.neg_log_prob(torch.sigmoid(z), logits=z)
+                (grad,) = torch.autograd.grad(value.sum(), z)
+        return grad
+
+
+class PowerPrior(Prior):
+    r"""The paper's prior :math:`p(c) = (\gamma + 1)\, c^{\gamma}`.
+
+    :math:`-\log \tilde p(c) = -\gamma \log c`, and :math:`\log Z = -\log(\gamma + 1)`. Larger
+    :math:`\gamma` pushes confidences up, so fewer pixels are given up on.
+
+    Args:
+        gamma: exponent :math:`\gamma \ge 0`; ``0`` is :class:`UniformPrior`.
+
+    Raises:
+        ValueError: if ``gamma < 0``.
+
+    Example:
+        >>> import torch
+        >>> from focused_loss import PowerPrior
+        >>> PowerPrior(gamma=2.0).neg_log_prob(torch.tensor([1.0, 0.5]))
+        tensor([-0.0000, 1.3863])
+    """
+
+    def __init__(self, gamma: float = 1.0) -> None:
+        if not gamma >= 0:
+            raise ValueError(f"PowerPrior needs gamma >= 0, got gamma={gamma}")
+        self.gamma = float(gamma)
+
+    @property
+    def log_normalizer(self) -> float:
+        return -math.log1p(self.gamma)
+
+    def neg_log_prob(self, confidence: Tensor, *, logits: Tensor | None = None) -> Tensor:
+        if logits is not None:
+            return torch.nn.functional.logsigmoid(logits).mul_(-self.gamma)
+        # xlogy keeps 0 * log 0 = 0 for gamma = 0.
+        return torch.xlogy(self.gamma, confidence).neg_()
+
+    def grad_neg_log_prob(self, confidence: Tensor, *, logits: Tensor | None = None) -> Tensor:
+        if logits is not None:
+            # d/dl [-gamma log sigmoid(l)] = -gamma (1 - sigmoid(l)) = -gamma sigmoid(-l)
+            return torch.sigmoid(-logits).mul_(-self.gamma)
+        return torch.reciprocal(confidence).mul_(-self.gamma)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(gamma={self.gamma})"
+
+
+class UniformPrior(PowerPrior):
+    """Uniform prior on :math:`[0, 1]` (:math:`\\gamma = 0`), the Kendall & Gal special case.
+
+    The prior term is zero; the loss is then the plain heteroscedastic likelihood.
+
+    Example:
+        >>> import torch
+        >>> from focused_loss import UniformPrior
+        >>> UniformPrior().neg_log_prob(torch.tensor([0.0, 0.3]))
+        tensor([0., 0.])
+    """
+
+    def __init__(self) -> None:
+        super().__init__(gamma=0.0)
+
+    def neg_log_prob(self, confidence: Tensor, *, logits: Tensor | None = None) -> Tensor:
+        return torch.zeros_like(confidence if logits is None else logits)
+
+    def grad_neg_log_prob(self, confidence: Tensor, *, logits: Tensor | None = None) -> Tensor:
+        return torch.zeros_like(confidence if logits is None else logits)
+
+    def __repr__(self) -> str:
+        return "UniformPrior()"
+
+
+class BetaPrior(Prior):
+    r"""Beta prior :math:`p(c) = c^{\alpha - 1} (1 - c)^{\beta - 1} / B(\alpha, \beta)`.
+
+    ``BetaPrior(gamma + 1, 1)`` equals ``PowerPrior(gamma)``; :math:`\beta > 1` additionally keeps
+    confidences away from exactly 1.
+
+    Args:
+        alpha: :math:`\alpha > 0`.
+        beta: :math:`\beta > 0`.
+
+    Raises:
+        ValueError: unless both parameters are positive.
+
+    Example:
+        >>> import torch
+        >>> from focused_loss import BetaPrior
+        >>> BetaPrior(alpha=2.0, beta=2.0).neg_log_prob(torch.tensor([0.5]))
+        tensor([1.3863])
+    """
+
+    def __init__(self, alpha: float = 2.0, beta: float = 1.0) -> None:
+        if not (alpha > 0 and beta > 0):
+            raise ValueError(f"BetaPrior needs alpha > 0 and beta > 0, got {alpha=}, {beta=}")
+        self.alpha = float(alpha)
+        self.beta = float(beta)
+
+    @property
+    def log_normalizer(self) -> float:
+        a, b = self.alpha, self.beta
+        return math.lgamma(a) + math.lgamma(b) - math.lgamma(a + b)
+
+    def neg_log_prob(self, confidence: Tensor, *, logits: Tensor | None = None) -> Tensor:
+        am1, bm1 = self.alpha - 1.0, self.beta - 1.0
+        if logits is not None:
+            log_c = torch.nn.functional.logsigmoid(logits)
+            log_1mc = torch.nn.functional.logsigmoid(-logits)
+            return log_c.mul_(-am1).sub_(log_1mc.mul_(bm1))
+        return torch.xlogy(am1, confidence).add_(torch.xlogy(bm1, 1.0 - confidence)).neg_()
+
+    def grad_neg_log_prob(self, confidence: Tensor, *, logits: Tensor | None = None) -> Tensor:
+        am1, bm1 = self.alpha - 1.0, self.beta - 1.0
+        if logits is not None:
+            # d/dl: -(alpha-1)(1 - c) + (beta-1) c, with c = sigmoid(l)
+            return torch.sigmoid(-logits).mul_(-am1).add_(torch.sigmoid(logits).mul_(bm1))
+        return torch.reciprocal(confidence).mul_(-am1).add_(
+            torch.reciprocal(1.0 - confidence).mul_(bm1)
+        )
+
+    def __repr__(self) -> str:
+        return f"BetaPrior(alpha={self.alpha}, beta={self.beta})"
+
+
+_REGISTRY: Registry[Prior] = Registry("prior", Prior)
+_REGISTRY.register("power", PowerPrior)
+_REGISTRY.register("uniform", UniformPrior)
+_REGISTRY.register("beta", BetaPrior)
+
+
+def available() -> list[str]:
+    """Names accepted wherever a prior may be given as a string.
+
+    Example:
+        >>> from focused_loss import priors
+        >>> priors.available()
+        ['beta', 'power', 'uniform']
+    """
+    return _REGISTRY.available()
+
+
+def get(name: str) -> Prior:
+    """The prior registered under ``name``, with its default parameters."""
+    return _REGISTRY.get(name)
+
+
+def resolve(spec: str | Prior) -> Prior:
+    """Return a :class:`Prior` given one or its registered name."""
+    return _REGISTRY.resolve(spec)

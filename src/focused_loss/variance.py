@@ -1,0 +1,189 @@
+r"""Variance maps: how a confidence :math:`c \in [0, 1]` sets the scale :math:`b(c)` of the loss.
+
+A variance map is a decreasing function :math:`b : [0, 1] \to [b_{\min}, b_{\max}]` with
+:math:`b_{\min} > 0`: a confident pixel (:math:`c = 1`) gets the smallest scale, so its error
+counts fully, and an unconfident one (:math:`c = 0`) the largest, so its error is attenuated.
+
+Write your own map by subclassing :class:`VarianceMap` and implementing
+:meth:`~VarianceMap.__call__` and the two bounds; :meth:`~VarianceMap.log_b` and
+:meth:`~VarianceMap.grad_log_b` have generic defaults that you may override with closed forms
+for speed.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+
+import torch
+from torch import Tensor
+
+from ._registry import Registry
+
+__all__ = [
+    "ExponentialVariance",
+    "LinearVariance",
+    "VarianceMap",
+    "available",
+    "get",
+    "resolve",
+]
+
+
+class VarianceMap(ABC):
+    """Interface of a variance map :math:`c \\mapsto b(c)`, applied elementwise."""
+
+    @abstractmethod
+    def __call__(self, confidence: Tensor) -> Tensor:
+        """The scale :math:`b(c) > 0` for each confidence in :math:`[0, 1]`."""
+
+    @property
+    @abstractmethod
+    def b_min(self) -> float:
+        """Smallest scale, reached at full confidence."""
+
+    @property
+    @abstractmethod
+    def b_max(self) -> float:
+        """Largest scale, reached at zero confidence."""
+
+    def log_b(self, confidence: Tensor) -> Tensor:
+        """:math:`\\log b(c)`; override when a closed form is more accurate."""
+        return torch.log(self(confidence))
+
+    def grad_log_b(self, confidence: Tensor) -> Tensor:
+        """:math:`\\frac{d}{dc} \\log b(c)`, elementwise.
+
+        The default differentiates :meth:`log_b` with autograd; built-in maps override it with the
+        closed form, which the fused loss kernels call once per forward.
+        """
+        with torch.enable_grad():
+            c = confidence.detach().requires_grad_(True)
+            (grad,) = torch.autograd.grad(self.log_b(c).sum(), c)
+        return grad
+
+
+class LinearVariance(VarianceMap):
+    r"""The paper's linear map :math:`b(c) = a - k c`.
+
+    Args:
+        k: slope, :math:`k > 0`.
+        a: value at :math:`c = 0`. Must satisfy :math:`a > k` so that :math:`b` stays positive on
+            :math:`[0, 1]`; the paper asks :math:`a \ge k + 1`, so that :math:`b \ge 1` and the
+            focused loss never amplifies an error beyond plain L1.
+
+    Raises:
+        ValueError: if ``k <= 0`` or ``a <= k``.
+
+    Example:
+        >>> import torch
+        >>> from focused_loss import LinearVariance
+        >>> LinearVariance(k=4.0, a=5.0)(torch.tensor([0.0, 0.5, 1.0]))
+        tensor([5., 3., 1.])
+    """
+
+    def __init__(self, k: float = 4.0, a: float = 5.0) -> None:
+        if not k > 0:
+            raise ValueError(f"LinearVariance needs k > 0, got k={k}")
+        if not a > k:
+            raise ValueError(
+                f"LinearVariance needs a > k so that b = a - k*c > 0 on [0, 1], got k={k}, a={a} "
+                "(the paper uses a >= k + 1)"
+            )
+        self.k = float(k)
+        self.a = float(a)
+
+    @property
+    def b_min(self) -> float:
+        return self.a - self.k
+
+    @property
+    def b_max(self) -> float:
+        return self.a
+
+    def __call__(self, confidence: Tensor) -> Tensor:
+        return torch.add(self.a, confidence, alpha=-self.k)
+
+    def grad_log_b(self, confidence: Tensor) -> Tensor:
+        return torch.reciprocal(self(confidence)).mul_(-self.k)
+
+    def __repr__(self) -> str:
+        return f"LinearVariance(k={self.k}, a={self.a})"
+
+
+class ExponentialVariance(VarianceMap):
+    r"""Log-linear map :math:`b(c) = b_{\max} (b_{\min} / b_{\max})^{c}`.
+
+    :math:`\log b` falls linearly from :math:`\log b_{\max}` at :math:`c = 0` to
+    :math:`\log b_{\min}` at :math:`c = 1`, so equal steps in confidence scale the error by equal
+    factors.
+
+    Args:
+        b_min: scale at full confidence, :math:`b_{\min} > 0`.
+        b_max: scale at zero confidence, :math:`b_{\max} > b_{\min}`.
+
+    Raises:
+        ValueError: unless ``0 < b_min < b_max``.
+
+    Example:
+        >>> import torch
+        >>> from focused_loss import ExponentialVariance
+        >>> ExponentialVariance(b_min=1.0, b_max=4.0)(torch.tensor([0.0, 0.5, 1.0]))
+        tensor([4., 2., 1.])
+    """
+
+    def __init__(self, b_min: float = 1.0, b_max: float = 5.0) -> None:
+        if not 0 < b_min < b_max:
+            raise ValueError(
+                f"ExponentialVariance needs 0 < b_min < b_max, got b_min={b_min}, b_max={b_max}"
+            )
+        self._b_min = float(b_min)
+        self._b_max = float(b_max)
+        self._log_b_max = math.log(b_max)
+        self._slope = math.log(b_min) - math.log(b_max)
+
+    @property
+    def b_min(self) -> float:
+        return self._b_min
+
+    @property
+    def b_max(self) -> float:
+        return self._b_max
+
+    def log_b(self, confidence: Tensor) -> Tensor:
+        return torch.add(self._log_b_max, confidence, alpha=self._slope)
+
+    def __call__(self, confidence: Tensor) -> Tensor:
+        return torch.exp(self.log_b(confidence))
+
+    def grad_log_b(self, confidence: Tensor) -> Tensor:
+        return torch.full_like(confidence, self._slope)
+
+    def __repr__(self) -> str:
+        return f"ExponentialVariance(b_min={self._b_min}, b_max={self._b_max})"
+
+
+_REGISTRY: Registry[VarianceMap] = Registry("variance map", VarianceMap)
+_REGISTRY.register("linear", LinearVariance)
+_REGISTRY.register("exponential", ExponentialVariance)
+
+
+def available() -> list[str]:
+    """Names accepted wherever a variance map may be given as a string.
+
+    Example:
+        >>> from focused_loss import variance
+        >>> variance.available()
+        ['exponential', 'linear']
+    """
+    return _REGISTRY.available()
+
+
+def get(name: str) -> VarianceMap:
+    """The variance map registered under ``name``, with its default parameters."""
+    return _REGISTRY.get(name)
+
+
+def resolve(spec: str | VarianceMap) -> VarianceMap:
+    """Return a :class:`VarianceMap` given one or its registered name."""
+    return _REGISTRY.resolve(spec)
