@@ -1,0 +1,447 @@
+"""Evaluation of trained stereo models: disparity accuracy, confidence ROC/AUC, ensemble, LRC.
+
+For each test pair, every model predicts at the test resolution; its disparity (scaled by the
+width ratio) and confidence are resized bilinearly back to the ground truth's resolution, where
+every metric is computed over the valid ground-truth pixels:
+
+* disparity: EPE, bad-1/3/5 and D1-all (D1-bg / D1-fg with KITTI's ``obj_map``), **pooled** over
+  all valid pixels of the test set (:class:`~focused_stereo.metrics.DisparityEvaluator`; the
+  per-image means are kept in ``metrics.json`` under ``"per_image"``);
+* confidence (models with confidence heads): the paper's AUC_avr (mean of per-image AUCs of the
+  ROC at ``theta`` px), AUC_opt (mean of the per-image optimal AUCs) and ratio = AUC_opt /
+  AUC_avr, from :class:`focused_loss.metrics.ConfidenceEvaluator`, plus its whole-dataset ROC;
+* optionally the left-right-consistency confidence of each model (a classical comparison row,
+  ``"<name> + LRC"``) and the confidence-guided ensemble of each confidence model with a
+  baseline (``"<name> + ensemble"``).
+
+Under ``torchrun`` each process evaluates every ``WORLD_SIZE``-th image and the evaluators'
+states are merged, so every rank returns the metrics of the whole test set (rank 0 writes).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+from torch.utils.data import Dataset
+from tqdm import tqdm
+
+from focused_loss.metrics import ConfidenceEvaluator
+from focused_stereo.build import uses_confidence
+from focused_stereo.checkpoint import load_model
+from focused_stereo.config import TrainConfig
+from focused_stereo.datasets import KITTI2015, FlyingThings3D, Middlebury2014, StereoSample
+from focused_stereo.distributed import DistContext, all_gather_objects, resolve_device
+from focused_stereo.ensemble import confidence_guided_ensemble
+from focused_stereo.errors import ConfigError, DatasetError
+from focused_stereo.flying_shapes import FlyingShapes
+from focused_stereo.metrics import DisparityEvaluator
+from focused_stereo.plots import PanelRow, RocCurve, save_panel, save_roc_plot
+from focused_stereo.predict import predict_pair
+from focused_stereo.report import write_metrics_json, write_report
+
+__all__ = [
+    "DEFAULT_RESOLUTIONS",
+    "available_test_sets",
+    "build_test_set",
+    "describe_model",
+    "evaluate",
+]
+
+# Test resolutions (H, W) of the paper; None: the images' own size.
+DEFAULT_RESOLUTIONS: dict[str, tuple[int, int] | None] = {
+    "flyingthings3d": (576, 960),
+    "middlebury2014": (640, 960),
+    "kitti2015": (375, 1280),
+    "flying-shapes": None,
+}
+
+TestSetFactory = Callable[[Path | None, TrainConfig], Dataset]
+
+
+def _needs_root(name: str, root: Path | None) -> Path:
+    if root is None:
+        raise DatasetError(f"dataset '{name}' needs its folder: pass --root DIR")
+    if not Path(root).is_dir():
+        raise DatasetError(f"dataset '{name}': root {root} is not a folder")
+    return Path(root)
+
+
+# The test split of each dataset. FlyingShapes renders the held-out scenes that the checkpoint's
+# own data section describes (size, disparity range, difficulty, seed); KITTI 2015 has no public
+# test ground truth, so its labelled "training" pairs are evaluated (the paper's validation).
+_TEST_SETS: dict[str, TestSetFactory] = {
+    "flying-shapes": lambda root, cfg: FlyingShapes(
+        split="test",
+        length=cfg.data.val_length,
+        size=cfg.data.size,
+        max_disparity=cfg.data.max_disparity,
+        difficulty=cfg.data.difficulty,
+        seed=cfg.train.seed,
+    ),
+    "flyingthings3d": lambda root, cfg: FlyingThings3D(
+        _needs_root("flyingthings3d", root), split="test", render_pass=cfg.data.render_pass
+    ),
+    "middlebury2014": lambda root, cfg: Middlebury2014(_needs_root("middlebury2014", root)),
+    "kitti2015": lambda root, cfg: KITTI2015(_needs_root("kitti2015", root), split="training"),
+}
+
+
+def available_test_sets() -> list[str]:
+    return sorted(_TEST_SETS)
+
+
+def build_test_set(name: str, root: Path | None, cfg: TrainConfig) -> Dataset:
+    """The test split of dataset ``name`` (see :func:`available_test_sets`).
+
+    Raises:
+        ConfigError: unknown name. DatasetError: no root where one is needed.
+        FileNotFoundError: a root without the dataset's layout (the message shows it).
+    """
+    if name not in _TEST_SETS:
+        known = ", ".join(available_test_sets())
+        raise ConfigError(f"unknown dataset '{name}'; available: {known}")
+    return _TEST_SETS[name](root, cfg)
+
+
+def describe_model(cfg: TrainConfig) -> dict:
+    """The loss and gamma of a checkpoint's configuration, for the tables.
+
+    ``gamma`` is that of the power prior; ``None`` for the baseline and for other priors.
+    """
+    focused = uses_confidence(cfg)
+    gamma = cfg.loss.gamma if focused and cfg.loss.prior == "power" else None
+    return {"loss": cfg.loss.name, "prior": cfg.loss.prior if focused else None, "gamma": gamma}
+
+
+def default_name(cfg: TrainConfig) -> str:
+    """A row name from the configuration: ``baseline (l1)``, ``focused-l1 gamma=0``, ..."""
+    if not uses_confidence(cfg):
+        return f"baseline ({cfg.loss.name})"
+    if cfg.loss.prior == "power":
+        return f"{cfg.loss.name} gamma={cfg.loss.gamma:g}"
+    return f"{cfg.loss.name} {cfg.loss.prior} prior"
+
+
+@dataclass
+class _Row:
+    """One line of the results table and the evaluators that fill it."""
+
+    checkpoint: str
+    info: dict
+    confidence_source: str | None
+    disparity: DisparityEvaluator = field(default_factory=DisparityEvaluator)
+    confidence: ConfidenceEvaluator | None = None
+
+
+@dataclass
+class _Model:
+    name: str
+    path: Path
+    module: nn.Module
+    cfg: TrainConfig
+
+    @property
+    def has_confidence(self) -> bool:
+        return uses_confidence(self.cfg)
+
+
+def _context() -> DistContext:
+    """This process's share of the work: all of it, unless a process group is running."""
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return DistContext(rank=torch.distributed.get_rank(),
+                           world_size=torch.distributed.get_world_size(),
+                           local_rank=int(os.environ.get("LOCAL_RANK", 0)))
+    return DistContext()
+
+
+def _absolute_error(disparity: Tensor, target: Tensor, valid: Tensor) -> Tensor:
+    return torch.where(valid, (disparity - target).abs(), torch.zeros_like(target))
+
+
+def evaluate(
+    models: Mapping[str, Path],
+    dataset: Dataset,
+    *,
+    dataset_name: str = "",
+    resolution: tuple[int, int] | None = None,
+    threshold: float = 1.0,
+    ensemble_with: Path | None = None,
+    ensemble_name: str = "baseline",
+    ensemble_fraction: float = 0.15,
+    lrc: bool = False,
+    limit: int | None = None,
+    device: str | torch.device = "auto",
+    out_dir: Path | None = None,
+    num_panels: int = 4,
+    title: str = "Evaluation",
+    notes: tuple[str, ...] = (),
+    progress: bool = True,
+) -> dict:
+    """Evaluates checkpoints on a test set; returns (and with ``out_dir`` writes) the metrics.
+
+    Args:
+        models: row name -> checkpoint path, in table order.
+        dataset: test pairs (:class:`~focused_stereo.datasets.StereoSample`), e.g. from
+            :func:`build_test_set`.
+        dataset_name: recorded in ``metrics.json``.
+        resolution: ``(H, W)`` the networks run at; ``None``: each pair's own size.
+        threshold: theta of the confidence ROC in pixels (the paper: 1; KITTI often 3).
+        ensemble_with: a baseline checkpoint; each confidence model gets a row
+            ``"<name> + ensemble"`` where its ``ensemble_fraction`` least-confident pixels per
+            image take the baseline's disparity. The baseline is a row of its own
+            (``ensemble_name``) unless it is one of ``models``.
+        lrc: add a row ``"<name> + LRC"`` per model: its disparity with the left-right-
+            consistency confidence (two extra passes per image).
+        limit: evaluate only the first ``limit`` pairs.
+        device: ``"auto"`` (CUDA when available), ``"cpu"``, ``"cuda"``...
+        out_dir: when given, ``metrics.json``, ``report.md``, ``roc.png`` and
+            ``panels/*.png`` (the first ``num_panels`` pairs) are written there; nothing is
+            replaced until everything has been computed.
+        title, notes: heading and extra paragraphs of ``report.md``.
+        progress: show a progress bar.
+
+    Returns:
+        The ``metrics.json`` content: ``{"models": {name: {"epe", "bad1", "bad3", "bad5",
+        "d1_all", ["d1_bg", "d1_fg"], "auc_avr", "auc_opt", "ratio", "checkpoint", ...}},
+        "dataset", "resolution", "num_images", "conventions"}``; confidence fields are
+        ``None`` for rows without confidence.
+
+    Raises:
+        CheckpointError: a missing, corrupt or mismatched checkpoint (before any evaluation).
+    """
+    if not models:
+        raise ConfigError("evaluate needs at least one checkpoint")
+    if not 0.0 <= ensemble_fraction <= 1.0:
+        raise ConfigError(f"ensemble fraction must lie in [0, 1], got {ensemble_fraction}")
+    ctx = _context()
+    device = resolve_device(str(device), ctx.local_rank)
+    loaded = _load_models(models, device)
+    baseline = _baseline(loaded, ensemble_with, ensemble_name, device)
+    if baseline is not None and baseline not in loaded:
+        loaded.append(baseline)
+    rows = _make_rows(loaded, baseline, threshold=threshold, lrc=lrc)
+
+    count = len(dataset) if limit is None else min(limit, len(dataset))
+    if count == 0:
+        raise DatasetError(f"dataset '{dataset_name}' has no pairs to evaluate")
+    indices = range(ctx.rank, count, ctx.world_size)
+    staging = Path(tempfile.mkdtemp(prefix=".evaluate-", dir=_staging_parent(out_dir))) \
+        if out_dir is not None and ctx.is_main else None
+    panels: list[str] = []
+    try:
+        bar = tqdm(indices, desc="evaluate", unit="pair", disable=not progress or not ctx.is_main,
+                   dynamic_ncols=True)
+        for index in bar:
+            sample = dataset[index]
+            panel_rows = _evaluate_pair(sample, loaded, rows, baseline,
+                                        resolution=resolution, fraction=ensemble_fraction,
+                                        lrc=lrc, device=device)
+            if staging is not None and len(panels) < num_panels:
+                name = _panel_name(sample, index)
+                save_panel(staging / "panels" / name, reference=sample.left,
+                           target=sample.disparity, valid=sample.valid, rows=panel_rows,
+                           title=str(sample.meta.get("name", index)))
+                panels.append(f"panels/{name}")
+        _merge_across_ranks(rows, ctx, threshold=threshold)
+        metrics = _metrics(rows, dataset_name=dataset_name, resolution=resolution,
+                           threshold=threshold, fraction=ensemble_fraction)
+        if staging is not None:
+            _write_outputs(staging, metrics, panels, threshold=threshold, title=title,
+                           notes=notes)
+            _publish(staging, Path(out_dir))
+    finally:
+        if staging is not None:
+            shutil.rmtree(staging, ignore_errors=True)
+    return metrics
+
+
+def _staging_parent(out_dir: Path | None) -> Path:
+    # Stage next to the destination so the final moves are renames on one file system.
+    parent = Path(out_dir)
+    parent.mkdir(parents=True, exist_ok=True)
+    return parent
+
+
+def _publish(staging: Path, out_dir: Path) -> None:
+    for source in sorted(staging.rglob("*")):
+        if source.is_file():
+            target = out_dir / source.relative_to(staging)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(source, target)
+
+
+def _load_models(models: Mapping[str, Path], device: torch.device) -> list[_Model]:
+    loaded = []
+    for name, path in models.items():
+        module, cfg = load_model(path, map_location=device)
+        loaded.append(_Model(name, Path(path), module, cfg))
+    return loaded
+
+
+def _baseline(loaded: list[_Model], path: Path | None, name: str,
+              device: torch.device) -> _Model | None:
+    if path is None:
+        return None
+    for model in loaded:
+        if model.path.resolve() == Path(path).resolve():
+            return model
+    module, cfg = load_model(path, map_location=device)
+    if name in {m.name for m in loaded}:
+        raise ConfigError(f"ensemble baseline name '{name}' is already a model's name")
+    return _Model(name, Path(path), module, cfg)
+
+
+def _make_rows(loaded: list[_Model], baseline: _Model | None, *, threshold: float,
+               lrc: bool) -> dict[str, _Row]:
+    rows: dict[str, _Row] = {}
+
+    def add(name: str, model: _Model, source: str | None) -> None:
+        if name in rows:
+            raise ConfigError(f"two rows are named '{name}': give the checkpoints distinct names")
+        confidence = ConfidenceEvaluator(threshold=threshold) if source else None
+        rows[name] = _Row(str(model.path), describe_model(model.cfg), source,
+                          confidence=confidence)
+
+    for model in loaded:
+        add(model.name, model, "model" if model.has_confidence else None)
+    for model in loaded:
+        if lrc:
+            add(f"{model.name} + LRC", model, "left-right consistency")
+        if baseline is not None and model is not baseline and model.has_confidence:
+            add(f"{model.name} + ensemble", model, None)
+    return rows
+
+
+def _update(row: _Row, disparity: Tensor, confidence: Tensor | None, sample_gt: Tensor,
+            valid: Tensor, obj_map: Tensor | None) -> None:
+    row.disparity.update(disparity, sample_gt, valid, obj_map)
+    if row.confidence is not None and confidence is not None:
+        row.confidence.update(confidence, _absolute_error(disparity, sample_gt, valid), mask=valid)
+
+
+def _evaluate_pair(sample: StereoSample, loaded: list[_Model], rows: dict[str, _Row],
+                   baseline: _Model | None, *, resolution: tuple[int, int] | None,
+                   fraction: float, lrc: bool, device: torch.device) -> list[PanelRow]:
+    left = sample.left[None].to(device)
+    right = sample.right[None].to(device)
+    target = sample.disparity[None].to(device)
+    valid = sample.valid[None].to(device)
+    obj_map = sample.meta.get("obj_map")
+    obj_map = obj_map[None].to(device) if isinstance(obj_map, Tensor) else None
+    predictions = {}
+    for model in loaded:
+        prediction, consistency = predict_pair(model.module, left, right, resolution=resolution,
+                                               lrc=lrc)
+        predictions[model.name] = prediction
+        _update(rows[model.name], prediction.disparity.float(), prediction.confidence, target,
+                valid, obj_map)
+        if lrc:
+            _update(rows[f"{model.name} + LRC"], prediction.disparity.float(), consistency,
+                    target, valid, obj_map)
+    if baseline is not None:
+        fallback = predictions[baseline.name].disparity
+        for model in loaded:
+            name = f"{model.name} + ensemble"
+            if name in rows:
+                own = predictions[model.name]
+                ensembled = confidence_guided_ensemble(own.disparity, own.confidence, fallback,
+                                                       fraction=fraction)
+                _update(rows[name], ensembled.float(), None, target, valid, obj_map)
+    return [PanelRow(m.name, predictions[m.name].disparity[0].cpu(),
+                     None if predictions[m.name].confidence is None
+                     else predictions[m.name].confidence[0].cpu())
+            for m in loaded]
+
+
+def _panel_name(sample: StereoSample, index: int) -> str:
+    raw = str(sample.meta.get("name", index))
+    safe = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in raw)
+    return f"{index:04d}_{safe}.png"
+
+
+def _merge_across_ranks(rows: dict[str, _Row], ctx: DistContext, *, threshold: float) -> None:
+    if not ctx.distributed:
+        return
+    states = {name: (row.disparity.state_dict(),
+                     None if row.confidence is None else row.confidence.state_dict())
+              for name, row in rows.items()}
+    gathered = all_gather_objects(states, ctx)
+    for name, row in rows.items():
+        row.disparity.reset()
+        if row.confidence is not None:
+            row.confidence.reset()
+        for state in gathered:
+            disparity_state, confidence_state = state[name]
+            other = DisparityEvaluator()
+            other.load_state_dict(disparity_state)
+            row.disparity.merge(other)
+            if row.confidence is not None:
+                other_confidence = ConfidenceEvaluator(threshold=threshold)
+                other_confidence.load_state_dict(confidence_state)
+                row.confidence.merge(other_confidence)
+
+
+def _metrics(rows: dict[str, _Row], *, dataset_name: str, resolution: tuple[int, int] | None,
+             threshold: float, fraction: float) -> dict:
+    models = {}
+    num_images = 0
+    for name, row in rows.items():
+        disparity = row.disparity.compute()
+        num_images = disparity["num_images"]
+        entry = dict(disparity["pooled"])
+        confidence = row.confidence.compute() if row.confidence is not None else None
+        entry.update({
+            "auc_avr": confidence["auc_avr"] if confidence else None,
+            "auc_opt": confidence["auc_opt"] if confidence else None,
+            "ratio": confidence["ratio"] if confidence else None,
+            "checkpoint": row.checkpoint,
+            **row.info,
+            "confidence": row.confidence_source,
+            "per_image": disparity["per_image"],
+        })
+        if confidence:
+            entry["auc_opt_pooled"] = confidence["auc_opt_pooled"]
+            entry["error_rate"] = confidence["error_rate"]
+            entry["roc"] = {"densities": list(confidence["densities"]),
+                            "error_rate": list(confidence["roc"])}
+        models[name] = entry
+    return {
+        "models": models,
+        "dataset": dataset_name,
+        "resolution": list(resolution) if resolution is not None else None,
+        "num_images": num_images,
+        "conventions": {
+            "disparity_reduction": "pooled",
+            "disparity_metrics_at": "ground-truth resolution (predictions resized bilinearly, "
+                                    "disparity scaled by the width ratio)",
+            "auc": "per-image mean (AUC_avr, AUC_opt); roc: whole-dataset curve",
+            "roc_threshold": threshold,
+            "d1": "|d - d_gt| > 3 px and > 0.05 * d_gt",
+            "ensemble_fraction": fraction,
+            "resolution_order": "[height, width]",
+        },
+    }
+
+
+def _write_outputs(staging: Path, metrics: dict, panels: list[str], *,
+                   threshold: float, title: str, notes: tuple[str, ...]) -> None:
+    curves = {
+        name: RocCurve(entry["roc"]["densities"], entry["roc"]["error_rate"],
+                       entry["error_rate"])
+        for name, entry in metrics["models"].items() if "roc" in entry
+    }
+    roc_image = None
+    if curves:
+        save_roc_plot(curves, staging / "roc.png", threshold=threshold,
+                      title=f"Confidence ROC ({metrics['dataset'] or 'test set'})")
+        roc_image = "roc.png"
+    write_metrics_json(staging / "metrics.json", metrics)
+    write_report(staging / "report.md", metrics, title=title, roc_image=roc_image,
+                 panels=panels, notes=notes)
