@@ -1,0 +1,349 @@
+"""Confidence evaluation: ROC error-rate curve, AUC, optimal AUC, sparsification and AUSE.
+
+Conventions used throughout:
+
+- A higher confidence means more confident. Any real-valued score works here (only
+  :class:`~focused_loss.metrics.ConfidenceEvaluator`'s whole-dataset histogram needs ``[0, 1]``).
+- ``error`` is the per-pixel absolute error ``|prediction - target|``. A pixel is valid where
+  ``mask`` is true and ``error`` is finite (an inf / NaN target makes the error non-finite).
+- The ROC curve of Hu & Mordohai (PAMI 2012) plots, for densities ``p`` (default 5%, 10%, ...,
+  100%), the error *rate* (a fraction in ``[0, 1]``, not a percentage) of the ``n = round(p N)``
+  most confident of the ``N`` valid pixels, where a pixel is wrong when ``error > threshold``.
+  Its AUC is therefore also in ``[0, 1]``; lower is better.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+from focused_loss.metrics._ranking import descending_keys, sorted_prefix_sums, split_at_ranks
+
+Ties = Literal["average", "include", "sort"]
+AucConvention = Literal["densities", "from_zero"]
+_TIES = ("average", "include", "sort")
+_CONVENTIONS = ("densities", "from_zero")
+
+
+def default_densities(device: torch.device | str | None = None) -> Tensor:
+    """The paper's density grid 0.05, 0.10, ..., 1.00 (20 points, float64)."""
+    return torch.arange(1, 21, dtype=torch.float64, device=device) / 20
+
+
+def default_fractions(device: torch.device | str | None = None) -> Tensor:
+    """Removed fractions 0.00, 0.05, ..., 0.95 of a sparsification curve (20 points, float64)."""
+    return torch.arange(0, 20, dtype=torch.float64, device=device) / 20
+
+
+def _grid(values, default: Tensor, *, name: str, low_open: bool) -> Tensor:
+    grid = default if values is None else torch.as_tensor(values, dtype=torch.float64)
+    grid = grid.to(device=default.device, dtype=torch.float64)
+    if grid.ndim != 1 or grid.numel() == 0:
+        raise ValueError(f"{name} must be a non-empty 1-D sequence, got shape {tuple(grid.shape)}")
+    if not bool(torch.isfinite(grid).all()) or bool((grid[1:] <= grid[:-1]).any()):
+        raise ValueError(f"{name} must be finite and strictly increasing, got {grid.tolist()}")
+    low, high = float(grid[0]), float(grid[-1])
+    if (low <= 0.0 if low_open else low < 0.0) or (high > 1.0 if low_open else high >= 1.0):
+        interval = "(0, 1]" if low_open else "[0, 1)"
+        raise ValueError(f"{name} must lie in {interval}, got {grid.tolist()}")
+    return grid
+
+
+def as_images(
+    confidence: Tensor, error: Tensor, mask: Tensor | None, *, per_image: bool
+) -> tuple[Tensor, Tensor, Tensor, int]:
+    """Validate inputs and flatten them to ``(confidence, error, image_index, B)``.
+
+    With ``per_image`` a tensor of 3 or more dimensions is a batch: its leading dimension indexes
+    images. Otherwise all pixels form one image. Invalid pixels get image index ``B`` (a row no
+    query asks about), which avoids compacting the inputs; their error is set to 0.
+    """
+    if not isinstance(confidence, Tensor) or not isinstance(error, Tensor):
+        raise ValueError("confidence and error must be tensors")
+    if confidence.shape != error.shape:
+        raise ValueError(
+            f"confidence and error must have the same shape, got {tuple(confidence.shape)} "
+            f"and {tuple(error.shape)}"
+        )
+    if mask is not None and mask.shape != confidence.shape:
+        raise ValueError(
+            f"mask must have the shape of confidence {tuple(confidence.shape)}, "
+            f"got {tuple(mask.shape)}"
+        )
+    if confidence.numel() == 0:
+        raise ValueError("confidence and error are empty")
+    if confidence.is_complex() or error.is_complex():
+        raise ValueError("confidence and error must be real")
+    num_images = confidence.shape[0] if per_image and confidence.ndim >= 3 else 1
+    valid = torch.isfinite(error)
+    if mask is not None:
+        valid = valid & mask.to(torch.bool)
+    valid = valid.reshape(-1)
+    conf = confidence.reshape(-1)
+    if bool((torch.isnan(conf) & valid).any()):
+        raise ValueError("confidence contains NaN at valid pixels")
+    image = torch.arange(num_images, dtype=torch.int32, device=conf.device).repeat_interleave(
+        conf.numel() // num_images
+    )
+    image = torch.where(valid, image, num_images)
+    return conf, torch.where(valid, error.reshape(-1), 0), image, num_images
+
+
+def top_means(
+    confidence: Tensor, value: Tensor, image: Tensor, num_images: int, densities: Tensor,
+    ties: str,
+) -> tuple[Tensor, Tensor]:
+    """Mean of ``value`` over the ``round(p N)`` most confident valid pixels of every image.
+
+    ``image`` is :func:`as_images`' index (``num_images`` for invalid pixels) and ``value``
+    per pixel, bool (a rate, counted exactly) or float64. Returns ``(means [B, D] float64,
+    num_valid [B] int64)``; images without a valid pixel get zeros.
+    """
+    if ties not in _TIES:
+        raise ValueError(f"ties must be one of {_TIES}, got {ties!r}")
+    num_valid = torch.bincount(image, minlength=num_images + 1)[:num_images]
+    total = num_valid.double().unsqueeze(1)
+    # round half up, as MATLAB's int32() in the published tools; at least one pixel
+    ranks = torch.floor(densities * total + 0.5).clamp(min=1).minimum(total.clamp(min=1))
+    ranks = ranks.to(torch.int64).reshape(-1)
+    query_image = torch.arange(num_images, device=image.device).repeat_interleave(
+        densities.numel()
+    )
+    if ties == "sort":
+        sums = sorted_prefix_sums(confidence, image, value, ranks, query_image, num_images + 1)
+        means = sums / ranks
+    else:
+        key, digits = descending_keys(confidence)
+        split = split_at_ranks(key, digits, image, value, ranks, query_image, num_images + 1)
+        group_count = split.group_count.clamp(min=1)
+        if ties == "average":
+            # random tie-breaking in expectation: the straddling group counts pro rata
+            taken = ranks - split.count_before
+            means = (split.value_before + taken * split.group_value / group_count) / ranks
+        else:  # "include": the whole straddling group, i.e. selection by conf >= percentile
+            means = (split.value_before + split.group_value) / (
+                split.count_before + split.group_count
+            ).clamp(min=1)
+    means = means.view(num_images, densities.numel())
+    return torch.where(num_valid.unsqueeze(1) > 0, means, torch.zeros_like(means)), num_valid
+
+
+def _require_valid(num_valid: Tensor) -> None:
+    if not bool((num_valid > 0).all()):
+        raise ValueError("no valid pixel (mask false or error non-finite everywhere)")
+
+
+def _check_threshold(threshold: float) -> None:
+    if not math.isfinite(threshold) or threshold < 0:
+        raise ValueError(f"threshold must be finite and >= 0, got {threshold}")
+
+
+def roc_curve(
+    confidence: Tensor,
+    error: Tensor,
+    *,
+    threshold: float = 1.0,
+    densities=None,
+    mask: Tensor | None = None,
+    ties: Ties = "average",
+) -> Tensor:
+    r"""Error rate of the most confident pixels at each density (Hu & Mordohai's ROC).
+
+    For each density :math:`p` the :math:`n = \mathrm{round}(pN)` most confident of the
+    :math:`N` valid pixels are taken (at least one) and the fraction of them with
+    ``error > threshold`` is returned. All valid pixels of the input form one curve.
+
+    Ties in confidence are resolved by ``ties``:
+
+    - ``"average"`` (default): random tie-breaking in expectation. A tie group straddling the
+      cut contributes its own error rate times the number of its pixels taken. A constant
+      confidence gives the full-density error rate at every density, and the curve is
+      unchanged by any strictly increasing transform of the confidence.
+    - ``"include"``: selection by ``confidence >= c_n`` (``c_n`` the confidence of the ``n``-th
+      pixel), i.e. whole tie groups, as in percentile-threshold tools; the rate is over the
+      pixels actually selected.
+    - ``"sort"``: the first ``n`` pixels of a stable descending sort (ties in input order).
+
+    Args:
+        confidence: any shape, real; higher means more confident. NaN at a valid pixel raises.
+        error: absolute error, the shape of ``confidence``. Non-finite entries are invalid.
+        threshold: a pixel is wrong when ``error > threshold`` (the paper uses 1 px).
+        densities: strictly increasing values in ``(0, 1]``; default 0.05, 0.10, ..., 1.00.
+        mask: optional bool, the shape of ``confidence``; false entries are invalid.
+        ties: ``"average"``, ``"include"`` or ``"sort"``.
+
+    Returns:
+        float64 tensor ``[D]`` of error rates in ``[0, 1]``, on the input's device.
+
+    Example:
+        >>> conf = torch.tensor([0.9, 0.8, 0.3, 0.1])
+        >>> err = torch.tensor([0.2, 0.5, 3.0, 0.1])
+        >>> roc_curve(conf, err, densities=[0.5, 1.0])
+        tensor([0.0000, 0.2500], dtype=torch.float64)
+    """
+    _check_threshold(threshold)
+    grid = _grid(densities, default_densities(confidence.device), name="densities",
+                 low_open=True)
+    conf, err, image, num_images = as_images(confidence, error, mask, per_image=False)
+    wrong = err > threshold
+    rates, num_valid = top_means(conf, wrong, image, num_images, grid, ties)
+    _require_valid(num_valid)
+    return rates[0]
+
+
+def oracle_roc_curve(
+    error: Tensor, *, threshold: float = 1.0, densities=None, mask: Tensor | None = None
+) -> Tensor:
+    """The empirical optimum: :func:`roc_curve` of the oracle confidence ``-error``.
+
+    Every correct pixel ranks first, so at ``n`` pixels the rate is ``max(0, n - N_ok) / n``;
+    computed from counts alone. Equals ``roc_curve(-error, error, ties="average")``.
+    """
+    _check_threshold(threshold)
+    grid = _grid(densities, default_densities(error.device), name="densities", low_open=True)
+    _, err, image, _ = as_images(error, error, mask, per_image=False)
+    valid = image == 0
+    _require_valid(valid.sum().view(1))
+    total = float(valid.sum())
+    num_ok = float((valid & (err <= threshold)).sum())
+    ranks = torch.floor(grid * total + 0.5).clamp(min=1, max=total)
+    return (ranks - num_ok).clamp(min=0) / ranks
+
+
+def auc(curve: Tensor, densities=None, *, convention: AucConvention = "densities") -> Tensor:
+    """Area under a curve over densities by the trapezoid rule (last dimension).
+
+    Two published conventions, both exact trapezoid sums:
+
+    - ``"densities"`` (default, the paper's): only the given points, e.g. the 20 points
+      5%..100% with spacing 0.05, which covers 95% of the density axis. A constant curve at
+      ``eps`` gives ``0.95 * eps`` on the default grid.
+    - ``"from_zero"``: the point at density 0 is prepended with the value of the first point
+      (the curve extended flat; an empty selection has no error rate), covering ``[0, 1]``
+      when the last density is 1. A constant curve at ``eps`` gives ``eps``.
+
+    Args:
+        curve: ``[..., D]`` values at ``densities``.
+        densities: the ``D`` densities; default 0.05, ..., 1.00.
+        convention: ``"densities"`` or ``"from_zero"``.
+
+    Returns:
+        float64 tensor of shape ``curve.shape[:-1]``.
+    """
+    if convention not in _CONVENTIONS:
+        raise ValueError(f"convention must be one of {_CONVENTIONS}, got {convention!r}")
+    grid = _grid(densities, default_densities(curve.device), name="densities", low_open=True)
+    if curve.shape[-1:] != grid.shape:
+        raise ValueError(
+            f"curve has {tuple(curve.shape[-1:])} points but densities has {grid.numel()}"
+        )
+    values = curve.double()
+    if convention == "from_zero":
+        values = torch.cat([values[..., :1], values], dim=-1)
+        grid = torch.cat([grid.new_zeros(1), grid])
+    return torch.trapezoid(values, grid, dim=-1)
+
+
+def optimal_auc(error_rate):
+    r"""Closed-form optimal AUC for a full-density error rate :math:`\epsilon`.
+
+    :math:`\mathrm{AUC}_{opt} = \epsilon + (1-\epsilon)\ln(1-\epsilon)`, the integral over
+    ``[0, 1]`` of the oracle curve (zero up to density ``1 - eps``). Accepts a float (returns a
+    float) or a tensor. E.g. ``optimal_auc(0.1420) = 0.0106`` and ``optimal_auc(0.1337) =
+    0.0094`` (4 d.p., the paper's Table 1).
+    """
+    if isinstance(error_rate, Tensor):
+        if bool(((error_rate < 0) | (error_rate > 1) | torch.isnan(error_rate)).any()):
+            raise ValueError("error_rate must lie in [0, 1]")
+        rest = 1 - error_rate.double()
+        return error_rate.double() + torch.xlogy(rest, rest)
+    eps = float(error_rate)
+    if not 0.0 <= eps <= 1.0:
+        raise ValueError(f"error_rate must lie in [0, 1], got {eps}")
+    return eps + ((1 - eps) * math.log(1 - eps) if eps < 1.0 else 0.0)
+
+
+def auc_ratio(optimal, achieved):
+    """The paper's ratio ``AUC_opt / AUC`` (higher is better, 1 for an oracle).
+
+    ``0 / 0`` (no error at all) gives 1. Floats in, float out; tensors in, tensor out.
+    """
+    if isinstance(optimal, Tensor) or isinstance(achieved, Tensor):
+        optimal = torch.as_tensor(optimal, dtype=torch.float64)
+        achieved = torch.as_tensor(achieved, dtype=torch.float64, device=optimal.device)
+        if bool((achieved < 0).any()):
+            raise ValueError("AUC must be >= 0")
+        return torch.where(achieved > 0, optimal / achieved.clamp(min=1e-300),
+                           torch.ones_like(optimal))
+    if achieved < 0:
+        raise ValueError(f"AUC must be >= 0, got {achieved}")
+    return optimal / achieved if achieved > 0 else 1.0
+
+
+def sparsification_curve(
+    confidence: Tensor,
+    error: Tensor,
+    *,
+    fractions=None,
+    mask: Tensor | None = None,
+    ties: Ties = "average",
+) -> Tensor:
+    """Mean error of the pixels left after removing the least confident fraction ``f``.
+
+    At each removed fraction ``f`` the ``round((1 - f) N)`` most confident valid pixels are kept
+    (ties as in :func:`roc_curve`) and their mean ``error`` is returned. The oracle curve is
+    ``sparsification_curve(-error, error)``.
+
+    Args:
+        confidence, error, mask, ties: as in :func:`roc_curve`.
+        fractions: strictly increasing values in ``[0, 1)``; default 0.00, 0.05, ..., 0.95.
+
+    Returns:
+        float64 tensor ``[F]``.
+    """
+    grid = _grid(fractions, default_fractions(confidence.device), name="fractions",
+                 low_open=False)
+    conf, err, image, num_images = as_images(confidence, error, mask, per_image=False)
+    means, num_valid = top_means(conf, err.double(), image, num_images, 1 - grid, ties)
+    _require_valid(num_valid)
+    return means[0]
+
+
+def ause(
+    confidence: Tensor,
+    error: Tensor,
+    *,
+    fractions=None,
+    mask: Tensor | None = None,
+    normalize: bool = False,
+) -> Tensor:
+    """Area Under the Sparsification Error: area between the sparsification and oracle curves.
+
+    ``AUSE = trapezoid(sparsification - oracle, fractions)`` with tie-aware (``"average"``)
+    curves. The oracle removes the largest errors first, so the integrand is never negative:
+    ``AUSE >= 0``, and lower is better (0 when the confidence orders pixels like ``-error``).
+    With ``normalize`` both curves are divided by the mean error of all valid pixels, which
+    makes the value unit-free.
+
+    Args:
+        confidence, error, mask: as in :func:`roc_curve`.
+        fractions: removed fractions, default 0.00, 0.05, ..., 0.95.
+        normalize: divide by the full-density mean error.
+
+    Returns:
+        float64 scalar tensor.
+    """
+    grid = _grid(fractions, default_fractions(confidence.device), name="fractions",
+                 low_open=False)
+    curve = sparsification_curve(confidence, error, fractions=grid, mask=mask)
+    oracle = sparsification_curve(-error, error, fractions=grid, mask=mask)
+    gap = curve - oracle
+    if normalize:
+        valid = torch.isfinite(error) if mask is None else torch.isfinite(error) & mask.bool()
+        mean_error = error.double()[valid].mean()
+        gap = torch.where(mean_error > 0, gap / mean_error.clamp(min=1e-300),
+                          torch.zeros_like(gap))
+    return torch.trapezoid(gap, grid)
