@@ -1,0 +1,408 @@
+"""Stereo datasets: one base class, each dataset declaring its layout and its disparity reader.
+
+Every dataset returns :class:`StereoSample` ``(left, right, disparity, valid, meta)``:
+
+* ``left``, ``right``: ``[3, H, W]`` float32 RGB in [0, 1];
+* ``disparity``: ``[1, H, W]`` float32, positive, in left-view pixels; 0 where ``valid`` is False;
+* ``valid``: ``[1, H, W]`` bool;
+* ``meta``: dict collatable by ``torch.utils.data.default_collate`` (no None), always ``"name"``.
+
+A dataset with a ``transform`` applies it with a :class:`torch.Generator` derived from
+``(seed, index, epoch)``, so augmentation is the same whichever DataLoader worker loads an index.
+Call :meth:`StereoDataset.set_epoch` before each epoch (as with ``DistributedSampler``); with
+``persistent_workers=True`` the workers keep the epoch they were started with.
+
+Adding a dataset is a subclass with a ``layout`` string (shown when files are missing), an
+``index()`` that lists :class:`PairFiles`, and, if needed, a ``read_disparity``.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, ClassVar, NamedTuple, Protocol
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from focused_stereo.io import (
+    MiddleburyCalibration,
+    read_image,
+    read_kitti_disparity,
+    read_middlebury_calibration,
+    read_pfm,
+    read_png_array,
+)
+
+__all__ = [
+    "KITTI2015",
+    "FlyingThings3D",
+    "Middlebury2014",
+    "PairFiles",
+    "StereoDataset",
+    "StereoSample",
+    "Transform",
+]
+
+
+class StereoSample(NamedTuple):
+    """One rectified stereo pair with left-view ground truth (see the module docstring)."""
+
+    left: torch.Tensor
+    right: torch.Tensor
+    disparity: torch.Tensor
+    valid: torch.Tensor
+    meta: dict[str, Any]
+
+
+class Transform(Protocol):
+    """A sample-to-sample callable; random ones draw only from ``generator``."""
+
+    def __call__(
+        self, sample: StereoSample, *, generator: torch.Generator | None = None
+    ) -> StereoSample: ...
+
+
+class PairFiles(NamedTuple):
+    """The files of one sample. ``disparity`` None means no ground truth (a test split)."""
+
+    name: str
+    left: Path
+    right: Path
+    disparity: Path | None
+    extras: dict[str, Path]  # per-pixel integer maps added to meta, e.g. KITTI's obj_map
+
+
+def _seed_from(*key: int) -> int:
+    # SeedSequence hashes the whole key, so nearby (seed, index, epoch) give unrelated streams.
+    return int(np.random.SeedSequence([int(k) for k in key]).generate_state(1, np.uint64)[0])
+
+
+class StereoDataset(Dataset[StereoSample]):
+    """Base class: transform, per-index generators, file discovery and loading.
+
+    Subclasses of file-based datasets set ``layout`` and implement :meth:`index`; procedural
+    datasets override :meth:`load` and ``__len__`` and pass ``root=None``.
+
+    Args:
+        root: dataset root folder, or None for procedural datasets.
+        transform: optional :class:`Transform` applied in ``__getitem__``.
+        seed: seed of the per-index augmentation generators.
+    """
+
+    layout: ClassVar[str] = ""
+    stream: ClassVar[int] = 0  # keeps generators of different datasets apart for the same seed
+
+    def __init__(
+        self,
+        root: str | os.PathLike | None = None,
+        *,
+        transform: Transform | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.transform = transform
+        self.seed = int(seed)
+        self.epoch = 0
+        self.root = None if root is None else Path(root)
+        self.pairs: list[PairFiles] = [] if self.root is None else self._discover()
+
+    # -- subclass hooks -------------------------------------------------------------------------
+    def index(self) -> list[PairFiles]:
+        """List the samples under ``self.root`` (file-based datasets)."""
+        raise NotImplementedError(f"{type(self).__name__} must implement index() or load()")
+
+    def read_disparity(self, path: Path) -> tuple[torch.Tensor, torch.Tensor]:
+        """Ground truth as ``(disparity [1,H,W], valid [1,H,W])``; default: PFM, inf = invalid."""
+        disparity = read_pfm(path)[:1]
+        valid = torch.isfinite(disparity)
+        return torch.where(valid, disparity, torch.zeros_like(disparity)), valid
+
+    def extra_meta(self, index: int) -> dict[str, Any]:
+        """Non-spatial metadata added to every sample (e.g. calibration numbers)."""
+        return {}
+
+    # -- shared machinery -----------------------------------------------------------------------
+    def missing(self, problem: str) -> FileNotFoundError:
+        """A FileNotFoundError that names the problem and prints the expected tree."""
+        return FileNotFoundError(
+            f"{type(self).__name__}: {problem}\nExpected layout under {self.root}:\n{self.layout}"
+        )
+
+    def _discover(self) -> list[PairFiles]:
+        if not self.root.is_dir():
+            raise self.missing(f"root folder {self.root} does not exist")
+        pairs = self.index()
+        if not pairs:
+            raise self.missing("no samples found")
+        return pairs
+
+    @staticmethod
+    def match_pairs(
+        lefts: Sequence[Path], rights: Sequence[Path], key: Callable[[Path], str]
+    ) -> list[tuple[Path, Path]]:
+        """Pair left and right files by ``key``; ValueError naming the files without a partner."""
+        left_by_key = {key(p): p for p in lefts}
+        right_by_key = {key(p): p for p in rights}
+        unmatched = sorted(
+            [str(left_by_key[k]) for k in left_by_key.keys() - right_by_key.keys()]
+            + [str(right_by_key[k]) for k in right_by_key.keys() - left_by_key.keys()]
+        )
+        if unmatched:
+            shown = "\n  ".join(unmatched[:10])
+            more = f"\n  ... and {len(unmatched) - 10} more" if len(unmatched) > 10 else ""
+            raise ValueError(
+                f"{len(lefts)} left vs {len(rights)} right images; without a partner:\n  "
+                f"{shown}{more}"
+            )
+        return [(left_by_key[k], right_by_key[k]) for k in sorted(left_by_key)]
+
+    def set_epoch(self, epoch: int) -> None:
+        """Select the augmentation stream of ``epoch`` (call before iterating each epoch)."""
+        self.epoch = int(epoch)
+
+    def generator(self, index: int) -> torch.Generator:
+        """The CPU generator used to transform sample ``index`` in the current epoch."""
+        return torch.Generator().manual_seed(_seed_from(self.seed, self.stream, index, self.epoch))
+
+    def __len__(self) -> int:
+        return len(self.pairs)
+
+    def load(self, index: int) -> StereoSample:
+        """The untransformed sample ``index``; checks that all its files agree in size."""
+        files = self.pairs[index]
+        left, right = read_image(files.left), read_image(files.right)
+        shape = left.shape[-2:]
+        if files.disparity is None:
+            disparity = torch.zeros(1, *shape)
+            valid = torch.zeros(1, *shape, dtype=torch.bool)
+        else:
+            disparity, valid = self.read_disparity(files.disparity)
+        meta: dict[str, Any] = {"name": files.name}
+        for key, path in files.extras.items():
+            meta[key] = torch.from_numpy(read_png_array(path).astype(np.int64))[None]
+        sizes = {files.left: shape, files.right: right.shape[-2:]}
+        if files.disparity is not None:
+            sizes[files.disparity] = disparity.shape[-2:]
+        sizes.update({files.extras[k]: meta[k].shape[-2:] for k in files.extras})
+        if len(set(sizes.values())) > 1:
+            listing = "\n  ".join(f"{path}: {h}x{w}" for path, (h, w) in sizes.items())
+            raise ValueError(
+                f"{type(self).__name__}: sample {files.name!r} mixes sizes:\n  {listing}"
+            )
+        meta.update(self.extra_meta(index))
+        return StereoSample(left, right, disparity, valid, meta)
+
+    def __getitem__(self, index: int) -> StereoSample:
+        if not 0 <= index < len(self):
+            raise IndexError(f"index {index} out of range for {len(self)} samples")
+        sample = self.load(index)
+        if self.transform is not None:
+            sample = self.transform(sample, generator=self.generator(index))
+        return sample
+
+
+def _choice(name: str, value: str, options: Sequence[str]) -> str:
+    if value not in options:
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, options))}, got {value!r}")
+    return value
+
+
+class FlyingThings3D(StereoDataset):
+    """FlyingThings3D (Scene Flow) in its published layout, left-view ground truth.
+
+    Args:
+        root: folder holding ``frames_cleanpass``/``frames_finalpass`` and ``disparity``.
+        split: ``"train"`` (TRAIN) or ``"test"`` (TEST).
+        render_pass: ``"clean"`` or ``"final"``.
+        transform, seed: see :class:`StereoDataset`.
+
+    Image and disparity sizes are checked when a sample loads (a few published files are
+    malformed); a mismatch raises ValueError naming the files.
+    """
+
+    layout = """\
+frames_cleanpass/ (or frames_finalpass/)
+  TRAIN/ TEST/
+    A/ B/ C/
+      0000/ ... NNNN/
+        left/0006.png ... 0015.png
+        right/0006.png ... 0015.png
+disparity/
+  TRAIN/ TEST/ (same tree, .pfm files; left/ is used)"""
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        split: str = "train",
+        render_pass: str = "clean",
+        *,
+        transform: Transform | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.split = _choice("split", split, ("train", "test"))
+        self.render_pass = _choice("render_pass", render_pass, ("clean", "final"))
+        super().__init__(root, transform=transform, seed=seed)
+
+    def index(self) -> list[PairFiles]:
+        split = self.split.upper()
+        frames = self.root / f"frames_{self.render_pass}pass" / split
+        if not frames.is_dir():
+            raise self.missing(f"{frames} does not exist")
+        lefts = sorted(frames.glob("*/*/left/*.png"))
+        rights = sorted(frames.glob("*/*/right/*.png"))
+
+        def key(path: Path) -> str:
+            letter, sequence, frame = path.parts[-4], path.parts[-3], path.stem
+            return f"{split}/{letter}/{sequence}/{frame}"
+
+        pairs = []
+        no_gt = []
+        for left, right in self.match_pairs(lefts, rights, key):
+            disparity = (self.root / "disparity" / split).joinpath(
+                *left.parts[-4:-1], left.stem + ".pfm"
+            )
+            if not disparity.is_file():
+                no_gt.append(str(disparity))
+            pairs.append(PairFiles(key(left), left, right, disparity, {}))
+        if no_gt:
+            raise ValueError(f"{len(no_gt)} image pairs lack disparity files, e.g. {no_gt[:5]}")
+        return pairs
+
+
+class Middlebury2014(StereoDataset):
+    """Middlebury 2014 scenes with ``calib.txt`` parsed; unknown disparity (+inf) is invalid.
+
+    Args:
+        root: folder holding ``trainingF``/``trainingH``/``trainingQ`` (the MiddEval3 layout:
+            full, half, quarter resolution as published). For ``resolution="F"`` the scene
+            folders of the full-size 2014 release may also sit directly under ``root``.
+        scenes: optional scene names to keep (e.g. ``["Adirondack", "Motorcycle"]``); a name
+            that is not found raises FileNotFoundError.
+        resolution: ``"F"``, ``"H"`` or ``"Q"``; selects the published folder, nothing is
+            resampled (use :class:`~focused_stereo.transforms.Resize` for other sizes).
+        transform, seed: see :class:`StereoDataset`.
+
+    Ground truth is ``disp0.pfm`` (2014 release) or ``disp0GT.pfm`` (MiddEval3). ``meta`` adds
+    ``"ndisp"``, ``"baseline"`` and ``"doffs"``; :meth:`calibration` gives the whole record.
+    """
+
+    layout = """\
+trainingF/ trainingH/ trainingQ/      (or, for resolution "F", the scene folders directly)
+  <Scene>/
+    im0.png  im1.png  disp0.pfm (or disp0GT.pfm)  calib.txt"""
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        scenes: Sequence[str] | None = None,
+        resolution: str = "F",
+        *,
+        transform: Transform | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.resolution = _choice("resolution", resolution, ("F", "H", "Q"))
+        self.scenes = None if scenes is None else list(scenes)
+        super().__init__(root, transform=transform, seed=seed)
+        self.calibrations = [
+            read_middlebury_calibration(p.left.parent / "calib.txt") for p in self.pairs
+        ]
+
+    def index(self) -> list[PairFiles]:
+        base = self.root / f"training{self.resolution}"
+        if not base.is_dir():
+            if self.resolution != "F":
+                raise self.missing(f"{base} does not exist")
+            base = self.root
+        folders = sorted(p.parent for p in base.glob("*/im0.png"))
+        if self.scenes is not None:
+            found = {f.name: f for f in folders}
+            absent = [s for s in self.scenes if s not in found]
+            if absent:
+                raise self.missing(f"scenes {absent} not found under {base}")
+            folders = [found[s] for s in self.scenes]
+        pairs = []
+        for folder in folders:
+            right = folder / "im1.png"
+            ground_truth = [
+                folder / n for n in ("disp0.pfm", "disp0GT.pfm") if (folder / n).is_file()
+            ]
+            calib = folder / "calib.txt"
+            absent = [str(p) for p in (right, calib) if not p.is_file()]
+            if not ground_truth:
+                absent.append(str(folder / "disp0.pfm"))
+            if absent:
+                raise ValueError(f"scene {folder} is incomplete, missing: {', '.join(absent)}")
+            pairs.append(PairFiles(folder.name, folder / "im0.png", right, ground_truth[0], {}))
+        return pairs
+
+    def calibration(self, index: int) -> MiddleburyCalibration:
+        """The parsed ``calib.txt`` of sample ``index``."""
+        return self.calibrations[index]
+
+    def extra_meta(self, index: int) -> dict[str, Any]:
+        calib = self.calibrations[index]
+        return {"ndisp": calib.ndisp, "baseline": calib.baseline, "doffs": calib.doffs}
+
+
+class KITTI2015(StereoDataset):
+    """KITTI 2015 stereo (frame 10 of each sequence).
+
+    Args:
+        root: folder holding ``training/`` and/or ``testing/``.
+        split: ``"training"`` or ``"testing"``. The testing split has no public ground truth:
+            its samples carry ``disparity`` zeros and ``valid`` all False.
+        occ: ground truth with occluded pixels (``disp_occ_0``) or without (``disp_noc_0``).
+        transform, seed: see :class:`StereoDataset`.
+
+    When ``training/obj_map`` exists, ``meta["obj_map"]`` is its ``[1, H, W]`` int64 map
+    (0 = background, > 0 = foreground object) for the D1-bg / D1-fg split.
+    """
+
+    layout = """\
+training/
+  image_2/000000_10.png ...   (left)
+  image_3/000000_10.png ...   (right)
+  disp_occ_0/000000_10.png ...  disp_noc_0/000000_10.png ...  (uint16, value / 256)
+  obj_map/000000_10.png ...   (optional)
+testing/
+  image_2/  image_3/"""
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        split: str = "training",
+        occ: bool = True,
+        *,
+        transform: Transform | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.split = _choice("split", split, ("training", "testing"))
+        self.occ = bool(occ)
+        super().__init__(root, transform=transform, seed=seed)
+
+    def index(self) -> list[PairFiles]:
+        base = self.root / self.split
+        lefts = sorted((base / "image_2").glob("*_10.png"))
+        rights = sorted((base / "image_3").glob("*_10.png"))
+        if not lefts and not rights:
+            raise self.missing(f"no *_10.png images in {base / 'image_2'} and {base / 'image_3'}")
+        ground_truth = base / ("disp_occ_0" if self.occ else "disp_noc_0")
+        obj_map = base / "obj_map"
+        has_gt = self.split == "training"
+        if has_gt and not ground_truth.is_dir():
+            raise self.missing(f"{ground_truth} does not exist")
+        pairs = []
+        missing = []
+        for left, right in self.match_pairs(lefts, rights, key=lambda p: p.name):
+            disparity = ground_truth / left.name if has_gt else None
+            extras = {"obj_map": obj_map / left.name} if has_gt and obj_map.is_dir() else {}
+            missing += [str(p) for p in [disparity, *extras.values()] if p and not p.is_file()]
+            pairs.append(PairFiles(left.stem, left, right, disparity, extras))
+        if missing:
+            raise ValueError(f"{len(missing)} ground-truth files are missing, e.g. {missing[:5]}")
+        return pairs
+
+    def read_disparity(self, path: Path) -> tuple[torch.Tensor, torch.Tensor]:
+        return read_kitti_disparity(path)
