@@ -1,0 +1,198 @@
+"""DispFullNet: the published size, output contract, gradients, precision and layout."""
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+from focused_stereo.models import DispFullNet, MultiScaleOutput, Prediction
+
+PUBLISHED_PARAMETERS = 42_444_413
+CONFIDENCE_HEAD_PARAMETERS = 18_439
+
+
+def count(model):
+    return sum(p.numel() for p in model.parameters())
+
+
+def tiny(**kwargs):
+    kwargs.setdefault("width", 0.125)
+    kwargs.setdefault("max_displacement", 6)
+    kwargs.setdefault("generator", torch.Generator().manual_seed(0))
+    return DispFullNet(**kwargs)
+
+
+def random_pair(b, h, w, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(b, 3, h, w, generator=g), torch.rand(b, 3, h, w, generator=g)
+
+
+def test_published_parameter_count():
+    assert count(DispFullNet(width=1.0, confidence=False)) == PUBLISHED_PARAMETERS
+
+
+def test_confidence_heads_parameter_count():
+    with_heads = count(DispFullNet(width=1.0, confidence=True))
+    assert with_heads - PUBLISHED_PARAMETERS == CONFIDENCE_HEAD_PARAMETERS
+
+
+@pytest.mark.parametrize("width", [0.5, 0.25, 0.01])
+def test_width_scales_channels(width):
+    model = DispFullNet(width=width, confidence=False, max_displacement=40)
+    assert model.conv1[0].out_channels == max(1, round(64 * width))
+    assert model.conv6_1[0].out_channels == max(1, round(1024 * width))
+    # The correlation keeps its 2D + 1 channels whatever the width.
+    assert model.conv3[0].in_channels == 81 + max(1, round(64 * width))
+    assert model.decoder[-1].deconv[0].out_channels == max(1, round(16 * width))
+    assert count(model) < PUBLISHED_PARAMETERS * max(width, 0.01) ** 2 * 1.5 + 50_000
+
+
+@pytest.mark.parametrize(("h", "w"), [(64, 128), (70, 100), (33, 47), (5, 7), (130, 65)])
+def test_train_output_shapes(h, w):
+    model = tiny().train()
+    out = model(*random_pair(2, h, w))
+    assert isinstance(out, MultiScaleOutput)
+    assert len(out.disparities) == len(out.logits) == 7
+    for s, (disparity, logits) in enumerate(zip(out.disparities, out.logits, strict=True)):
+        expected = (2, 1, math.ceil(h / 2**s), math.ceil(w / 2**s))
+        assert disparity.shape == expected
+        assert logits.shape == expected
+        assert (disparity >= 0).all()
+
+
+def test_without_confidence_heads():
+    model = tiny(confidence=False)
+    left, right = random_pair(1, 40, 60)
+    assert not model.confidence
+    assert model.train()(left, right).logits is None
+    prediction = model.eval()(left, right)
+    assert isinstance(prediction, Prediction)
+    assert prediction.confidence is None
+    assert prediction.disparity.shape == (1, 1, 40, 60)
+
+
+def test_eval_output_is_finest_train_scale():
+    model = tiny()
+    left, right = random_pair(2, 45, 70)
+    with torch.no_grad():
+        train_out = model.train()(left, right)
+        prediction = model.eval()(left, right)
+    assert prediction.disparity.shape == prediction.confidence.shape == (2, 1, 45, 70)
+    torch.testing.assert_close(prediction.disparity, train_out.disparities[0])
+    torch.testing.assert_close(prediction.confidence, torch.sigmoid(train_out.logits[0]))
+    assert ((prediction.confidence > 0) & (prediction.confidence < 1)).all()
+    # Zero confidence-head biases: the initial confidence is moderate.
+    assert 0.3 < prediction.confidence.median() < 0.7
+
+
+def test_padding_then_crop():
+    # Any size is replicate-padded at the bottom/right to a multiple of 64, outputs cropped back.
+    model = tiny().train()
+    left, right = random_pair(1, 50, 90)
+    padded = [F.pad(x, (0, 128 - 90, 0, 64 - 50), mode="replicate") for x in (left, right)]
+    with torch.no_grad():
+        out = model(left, right)
+        out_padded = model(*padded)
+    for s, (a, b) in enumerate(zip(out.disparities, out_padded.disparities, strict=True)):
+        h, w = math.ceil(50 / 2**s), math.ceil(90 / 2**s)
+        torch.testing.assert_close(a, b[..., :h, :w])
+
+
+def test_every_parameter_gets_a_gradient():
+    model = tiny().train()
+    out = model(*random_pair(2, 128, 192))
+    loss = sum(d.mean() for d in out.disparities) + sum(g.mean() for g in out.logits)
+    loss.backward()
+    for name, p in model.named_parameters():
+        assert p.grad is not None, name
+        assert torch.isfinite(p.grad).all(), name
+        assert p.grad.abs().sum() > 0, name
+
+
+def test_deterministic_under_fixed_seed():
+    left, right = random_pair(1, 64, 96)
+
+    def train_two_steps(seed):
+        model = tiny(generator=torch.Generator().manual_seed(seed))
+        optimiser = torch.optim.Adam(model.parameters(), lr=1e-3)
+        for _ in range(2):
+            out = model(left, right)
+            loss = sum(d.mean() for d in out.disparities) + out.logits[0].mean()
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+        return torch.cat([p.detach().flatten() for p in model.parameters()])
+
+    first, again, other = train_two_steps(0), train_two_steps(0), train_two_steps(1)
+    assert torch.equal(first, again)
+    assert not torch.equal(first, other)
+
+
+def test_kaiming_initialisation():
+    model = DispFullNet(width=0.5, generator=torch.Generator().manual_seed(0))
+    weight = model.conv6_1[0].weight
+    fan_in = weight.shape[1] * 9
+    expected_std = math.sqrt(2 / (1 + 0.1**2)) / math.sqrt(fan_in)
+    assert abs(weight.std().item() / expected_std - 1) < 0.02
+    assert all(m.bias.abs().max() == 0 for m in model.modules() if isinstance(m, torch.nn.Conv2d))
+
+
+def test_learned_upsampling_starts_bilinear():
+    # The 1->1 prediction up-samplers start as bilinear interpolation: constants stay constant.
+    level = tiny().decoder[0]
+    constant = torch.full((1, 1, 4, 6), 7.0)
+    up = level.upsample_prediction(constant)
+    assert up.shape == (1, 1, 8, 12)
+    torch.testing.assert_close(up[..., 1:-1, 1:-1], torch.full((1, 1, 6, 10), 7.0))
+
+
+def test_autocast_bfloat16():
+    model = tiny().eval()
+    left, right = random_pair(1, 64, 128)
+    with torch.no_grad():
+        reference = model(left, right)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            low = model(left, right)
+    assert low.disparity.dtype == torch.bfloat16
+    assert torch.isfinite(low.disparity.float()).all()
+    assert torch.isfinite(low.confidence.float()).all()
+    scale = reference.disparity.abs().max()
+    assert (low.disparity.float() - reference.disparity).abs().max() < 0.1 * scale + 1e-3
+    assert (low.confidence.float() - reference.confidence).abs().max() < 0.05
+
+
+def test_autocast_bfloat16_backward():
+    model = tiny().train()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(*random_pair(1, 64, 64))
+        loss = sum(d.float().mean() for d in out.disparities)
+    loss.backward()
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+def test_channels_last_matches_contiguous():
+    model = tiny().eval()
+    left, right = random_pair(2, 64, 96)
+    with torch.no_grad():
+        reference = model(left, right)
+        model = model.to(memory_format=torch.channels_last)
+        out = model(*(x.to(memory_format=torch.channels_last) for x in (left, right)))
+    torch.testing.assert_close(out.disparity, reference.disparity, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(out.confidence, reference.confidence, atol=1e-5, rtol=1e-4)
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="width"):
+        DispFullNet(width=0.0)
+    with pytest.raises(ValueError, match="max_displacement"):
+        DispFullNet(width=0.1, max_displacement=-1)
+    with pytest.raises(ValueError, match="input_mean"):
+        DispFullNet(width=0.1, input_mean=(0.5,))
+    with pytest.raises(TypeError):
+        DispFullNet(0.5)  # keyword-only
+    model = tiny()
+    left, right = random_pair(1, 32, 32)
+    with pytest.raises(ValueError, match=r"\[B, 3, H, W\]"):
+        model(left, right[..., :16])
+    with pytest.raises(ValueError, match=r"\[B, 3, H, W\]"):
+        model(left[:, :1], right[:, :1])
