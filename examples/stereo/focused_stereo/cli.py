@@ -1,0 +1,267 @@
+"""The ``focused-stereo`` command: train, evaluate, predict, demo, reproduce.
+
+Every subcommand has ``--help``. Errors caused by the input (a missing or damaged checkpoint,
+an unknown config key or preset, a dataset folder without the expected layout...) print one line,
+``focused-stereo <command>: error: <what and where>``, and exit with code 2; files written before
+(checkpoints, logs, reports) are left as they were.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from focused_stereo.errors import UserError
+
+__all__ = ["build_parser", "main"]
+
+
+def _one_line(error: BaseException) -> str:
+    """A message on one line (dataset errors carry the expected tree on further lines)."""
+    return " ".join(part.strip() for part in str(error).splitlines() if part.strip())
+
+
+def _progress(args: argparse.Namespace) -> bool:
+    return not args.no_progress
+
+
+# -- train -----------------------------------------------------------------------------------
+def _train(args: argparse.Namespace) -> int:
+    from focused_stereo.config import load_config
+    from focused_stereo.train import train
+
+    cfg = load_config(args.config, overrides=args.set)
+    run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / Path(args.config).stem
+    result = train(cfg, run_dir, resume=args.resume, progress=_progress(args))
+    summary = ", ".join(f"{k}={v:.4g}" for k, v in result.metrics.items())
+    print(f"trained {result.step} steps; checkpoint: {result.checkpoint}"
+          + (f"; validation: {summary}" if summary else ""))
+    return 0
+
+
+# -- evaluate --------------------------------------------------------------------------------
+def _model_names(checkpoints: Sequence[str], names: Sequence[str] | None) -> dict[str, Path]:
+    from focused_stereo.checkpoint import load_model
+    from focused_stereo.evaluate import default_name
+
+    if names and len(names) != len(checkpoints):
+        raise UserError(f"got {len(names)} --name for {len(checkpoints)} --checkpoint; give one "
+                        "name per checkpoint or none")
+    models: dict[str, Path] = {}
+    for i, checkpoint in enumerate(checkpoints):
+        if names:
+            name = names[i]
+        else:
+            _, cfg = load_model(checkpoint)
+            name = default_name(cfg)
+        base, n = name, 2
+        while name in models:  # two runs of one configuration
+            name, n = f"{base} ({n})", n + 1
+        models[name] = Path(checkpoint)
+    return models
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from focused_stereo.checkpoint import load_model
+    from focused_stereo.distributed import init_distributed, shutdown_distributed
+    from focused_stereo.evaluate import DEFAULT_RESOLUTIONS, build_test_set, evaluate
+    from focused_stereo.predict import parse_resolution
+    from focused_stereo.report import format_table
+
+    models = _model_names(args.checkpoint, args.name)
+    _, cfg = load_model(next(iter(models.values())))
+    dataset = build_test_set(args.dataset, Path(args.root) if args.root else None, cfg)
+    if args.resolution is None:
+        resolution = DEFAULT_RESOLUTIONS.get(args.dataset)
+    elif args.resolution == "native":
+        resolution = None
+    else:
+        resolution = parse_resolution(args.resolution)
+    ctx = init_distributed(args.device)
+    try:
+        metrics = evaluate(
+            models, dataset, dataset_name=args.dataset, resolution=resolution,
+            threshold=args.roc_threshold, ensemble_with=args.ensemble_with,
+            ensemble_fraction=args.ensemble_fraction, lrc=args.lrc, limit=args.limit,
+            device=ctx.device, out_dir=Path(args.out), num_panels=args.panels,
+            title=f"Evaluation on {args.dataset}", progress=_progress(args),
+        )
+    finally:
+        shutdown_distributed(ctx)
+    if ctx.is_main:
+        print(format_table(metrics["models"]), end="")
+        print(f"wrote {Path(args.out) / 'metrics.json'} and {Path(args.out) / 'report.md'}")
+    return 0
+
+
+# -- predict ---------------------------------------------------------------------------------
+def _predict(args: argparse.Namespace) -> int:
+    from focused_stereo.checkpoint import load_model
+    from focused_stereo.distributed import resolve_device
+    from focused_stereo.predict import parse_resolution, predict_files
+
+    device = resolve_device(args.device)
+    model, _ = load_model(args.checkpoint, map_location=device)
+    resolution = parse_resolution(args.resolution) if args.resolution else None
+    files = predict_files(model, Path(args.left), Path(args.right), Path(args.out),
+                          resolution=resolution, device=device)
+    written = [files.disparity_pfm, files.disparity_png]
+    if files.confidence_png is None:
+        print("note: this model has no confidence heads (baseline); no confidence map written")
+    else:
+        written.append(files.confidence_png)
+    print("wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
+# -- demo and reproduce ----------------------------------------------------------------------
+def _demo(args: argparse.Namespace) -> int:
+    from focused_stereo.demo import run_demo
+
+    run_demo(Path(args.out), quick=args.quick, iterations=args.iterations,
+             test_images=args.test_images, device=args.device, progress=_progress(args))
+    return 0
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    from focused_stereo.reproduce import run_reproduce
+
+    out = Path(args.out) if args.out else Path("runs") / f"reproduce-{args.preset}"
+    run_reproduce(args.preset, out, root=Path(args.root) if args.root else None,
+                  gammas=args.gamma, iterations=args.iterations, device=args.device,
+                  progress=_progress(args))
+    return 0
+
+
+# -- parser ----------------------------------------------------------------------------------
+def _common(parser: argparse.ArgumentParser, *, device: bool = True) -> None:
+    if device:
+        parser.add_argument("--device", default="auto",
+                            help="auto (CUDA when available), cpu, cuda or cuda:N (default: auto)")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="focused-stereo",
+        description="Stereo matching with confidence inference: DispFullNet trained with the "
+                    "focused loss. Start with `focused-stereo demo --quick`.",
+    )
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = commands.add_parser("train", help="train a model from a preset or YAML config",
+                            description="Train DispFullNet with the baseline L1 or a focused "
+                                        "loss. The resolved config, a JSONL log and checkpoints "
+                                        "go into the run folder.")
+    p.add_argument("--config", required=True, metavar="PRESET|FILE",
+                   help="preset name (e.g. cpu-small, paper-flyingthings3d, kitti2015-finetune) "
+                        "or the path of a YAML config")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value, e.g. --set loss.gamma=0 (repeatable)")
+    p.add_argument("--run-dir", metavar="DIR", help="run folder (default: runs/<config name>)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --run-dir from its last checkpoint")
+    _common(p, device=False)
+    p.set_defaults(func=_train)
+
+    p = commands.add_parser(
+        "evaluate", help="evaluate checkpoints: disparity metrics, confidence ROC/AUC",
+        description="Evaluate one or more checkpoints on a test set: EPE, 1/3/5 px error and "
+                    "D1-all pooled over the valid pixels (D1-bg/fg on KITTI), and for "
+                    "confidence models AUC_avr, AUC_opt and ratio (per-image means). Writes "
+                    "metrics.json, report.md, roc.png and panels/ into --out.")
+    p.add_argument("--checkpoint", action="append", required=True, metavar="CKPT",
+                   help="a checkpoint (repeatable; one table row each)")
+    p.add_argument("--name", action="append", metavar="NAME",
+                   help="row name of each --checkpoint, in order (default: from its config)")
+    p.add_argument("--dataset", required=True, metavar="NAME",
+                   help="flying-shapes, flyingthings3d, middlebury2014 or kitti2015")
+    p.add_argument("--root", metavar="DIR", help="dataset folder (not for flying-shapes)")
+    p.add_argument("--resolution", metavar="HxW",
+                   help="run the networks at HEIGHTxWIDTH, e.g. 576x960 (the paper's 960x576), "
+                        "or 'native'. Default: the paper's (flyingthings3d 576x960, "
+                        "middlebury2014 640x960, kitti2015 375x1280), native for flying-shapes. "
+                        "Metrics are computed at the ground truth's resolution.")
+    p.add_argument("--roc-threshold", type=float, default=1.0, metavar="PX",
+                   help="theta of the confidence ROC: a pixel is wrong if its error exceeds it "
+                        "(default 1, the paper's; 3 is common on KITTI)")
+    p.add_argument("--ensemble-with", metavar="BASELINE_CKPT",
+                   help="add the confidence-guided ensemble of each confidence model with this "
+                        "baseline")
+    p.add_argument("--ensemble-fraction", type=float, default=0.15, metavar="F",
+                   help="share of least-confident pixels per image the baseline replaces "
+                        "(default 0.15, the paper's)")
+    p.add_argument("--lrc", action="store_true",
+                   help="add each model with left-right-consistency confidence (classical "
+                        "comparison; two extra passes per image)")
+    p.add_argument("--limit", type=int, metavar="N", help="evaluate only the first N pairs")
+    p.add_argument("--panels", type=int, default=4, metavar="N",
+                   help="visual panels of the first N pairs (default 4)")
+    p.add_argument("--out", default="runs/eval", metavar="DIR",
+                   help="output folder (default runs/eval)")
+    _common(p)
+    p.set_defaults(func=_evaluate)
+
+    p = commands.add_parser(
+        "predict", help="predict one stereo pair: disparity PFM/PNG and confidence PNG",
+        description="Predict the disparity (and confidence) of one rectified pair. Writes "
+                    "<left>_disparity.pfm (pixels), <left>_disparity.png (colour) and "
+                    "<left>_confidence.png (grey, white = confident) into --out.")
+    p.add_argument("--checkpoint", required=True, metavar="CKPT")
+    p.add_argument("left", metavar="LEFT", help="left image file")
+    p.add_argument("right", metavar="RIGHT", help="right image file")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--resolution", metavar="HxW",
+                   help="run the network at HEIGHTxWIDTH (default: the images' size)")
+    _common(p)
+    p.set_defaults(func=_predict)
+
+    p = commands.add_parser(
+        "demo", help="train and compare the baseline and focused models on synthetic data",
+        description="On a CPU and without any data: train the L1 baseline and the focused "
+                    "loss with gamma = 0 and gamma = 1 on FlyingShapes, evaluate the three on "
+                    "held-out scenes and write report.md (table, ROC plot, panels) and "
+                    "metrics.json. About 15 minutes on 2 cores; --quick about 2.")
+    p.add_argument("--out", default="runs/demo", metavar="DIR",
+                   help="output folder (default runs/demo)")
+    p.add_argument("--quick", action="store_true", help="a smaller budget (about 2 minutes)")
+    p.add_argument("--iterations", type=int, metavar="N",
+                   help="training steps per model instead of the budget's (small values are for "
+                        "smoke tests)")
+    p.add_argument("--test-images", type=int, metavar="N",
+                   help="held-out scenes to evaluate instead of the budget's")
+    _common(p)
+    p.set_defaults(func=_demo)
+
+    p = commands.add_parser(
+        "reproduce", help="the paper's ablation grid (baseline, gamma in {0, 0.5, 1, 2, 5})",
+        description="Train the baseline and the focused L1 loss for every gamma, evaluate them "
+                    "and write the table in the layout of the paper's Table 1. --preset paper "
+                    "is the paper's full setup: it needs FlyingThings3D (--root) and a GPU. "
+                    "--preset cpu runs the same grid on FlyingShapes on a CPU.")
+    p.add_argument("--preset", required=True, choices=("paper", "cpu"))
+    p.add_argument("--root", metavar="DIR", help="FlyingThings3D folder (--preset paper)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default runs/reproduce-PRESET)")
+    p.add_argument("--gamma", type=float, action="append", metavar="G",
+                   help="gamma of the grid (repeatable; default 0 0.5 1 2 5)")
+    p.add_argument("--iterations", type=int, metavar="N",
+                   help="training steps per model instead of the preset's")
+    _common(p)
+    p.set_defaults(func=_reproduce)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Runs the command line; returns the exit code (2 for bad input)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (UserError, FileNotFoundError) as error:
+        print(f"focused-stereo {args.command}: error: {_one_line(error)}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"focused-stereo {args.command}: interrupted", file=sys.stderr)
+        return 130
