@@ -283,92 +283,158 @@ def _focused(
     if source is not None:
         dtype = torch.promote_types(dtype, source.dtype)
     dtype = torch.promote_types(dtype, torch.float32)
-
-    # Invalid = non-finite target or masked out. A bool mask stays bool (cheapest multiply).
-    weight = torch.isfinite(target)
-    if mask is not None:
-        weight = weight & mask if mask.dtype == torch.bool else weight * mask.to(dtype)
-
-    loss = _FusedFocusedLoss.apply(
-        pred.to(dtype),
-        target.to(dtype),
-        None if source is None else source.to(dtype),
-        weight,
-        _KernelSpec(kind, variance_map, prior_obj, logits is not None, full),
+    if mask is not None and mask.dtype != torch.bool:
+        mask = mask.to(dtype)
+    spec = _KernelSpec(kind, variance_map, prior_obj, logits is not None, full, reduction)
+    return _FusedFocusedLoss.apply(
+        pred.to(dtype), target.to(dtype), None if source is None else source.to(dtype), mask, spec
     )
-    return reduce_loss(loss, weight, reduction, weighted=True)
 
 
 class _KernelSpec:
     """Static description of one fused loss evaluation."""
 
-    __slots__ = ("kind", "variance", "prior", "from_logits", "full")
+    __slots__ = ("kind", "variance", "prior", "from_logits", "full", "reduction")
 
     def __init__(
-        self, kind: str, variance: VarianceMap, prior: Prior, from_logits: bool, full: bool
+        self,
+        kind: str,
+        variance: VarianceMap,
+        prior: Prior,
+        from_logits: bool,
+        full: bool,
+        reduction: str,
     ) -> None:
         self.kind = kind
         self.variance = variance
         self.prior = prior
         self.from_logits = from_logits
         self.full = full
+        self.reduction = reduction
+
+
+# On CPU the elementwise chain runs over chunks of this many elements: each chunk's temporaries
+# stay in cache and are recycled by the allocator, which is several times faster than streaming
+# a dozen full-size temporaries through memory. Other devices run in one chunk.
+_CPU_CHUNK = 1 << 18
+
+
+def _flat(tensor: Tensor, shape: torch.Size) -> Tensor:
+    """``tensor`` broadcast to ``shape`` as a contiguous 1-D tensor (a copy only if needed)."""
+    return tensor.expand(shape).contiguous().view(-1)
 
 
 class _FusedFocusedLoss(torch.autograd.Function):
-    """Weighted per-element loss whose gradients are computed in the forward pass.
+    """Reduced (or per-element) weighted loss whose gradients are computed in the forward pass.
 
-    Every term is elementwise, so d loss_i / d input_i is known once the forward math is done;
-    saving those derivatives (one map per differentiable input) is cheaper in time and memory than
-    saving the intermediates autograd would keep.
+    Every term is elementwise, so d loss_i / d input_i is known once the forward math is done.
+    Saving those derivatives, already multiplied by the weight (one map per differentiable input,
+    plus the mean's 1 / count as a scalar), is cheaper in time and memory than saving the
+    intermediates that autograd would keep.
     """
 
     @staticmethod
-    def forward(ctx, pred, target, source, weight, spec):
+    def forward(ctx, pred, target, source, mask, spec):
+        shape = pred.shape
+        need_pred = ctx.needs_input_grad[0] or ctx.needs_input_grad[1]
+        need_source = source is not None and ctx.needs_input_grad[2]
+        flat_pred, flat_target = _flat(pred, shape), _flat(target, shape)
+        flat_source = None if source is None else _flat(source, shape)
+        flat_mask = None if mask is None else _flat(mask, shape)
+        n = flat_pred.numel()
+        chunk = _CPU_CHUNK if pred.device.type == "cpu" else max(n, 1)
+
+        # The mean's denominator is needed before the gradients are scaled, so count first.
+        inv_count = None
+        if spec.reduction == "mean":
+            count = _valid_count(flat_target, flat_mask, chunk)
+            inv_count = torch.where(count > 0, count, torch.ones_like(count)).reciprocal()
+
+        like = flat_pred
+        per_element = torch.empty_like(like) if spec.reduction == "none" else None
+        grad_pred = torch.empty_like(like) if need_pred else None
+        grad_source = torch.empty_like(like) if need_source else None
+        total = torch.zeros((), dtype=like.dtype, device=like.device)
         with torch.autocast(device_type=pred.device.type, enabled=False):
-            loss, grad_pred, grad_source = _fused_forward(
-                pred, target, source, weight, spec,
-                need_pred=ctx.needs_input_grad[0] or ctx.needs_input_grad[1],
-                need_source=source is not None and ctx.needs_input_grad[2],
-            )
-        ctx.source_shape = None if source is None else source.shape
-        ctx.pred_shape = pred.shape
-        ctx.save_for_backward(grad_pred, grad_source)
-        return loss
+            for start in range(0, n, chunk):
+                part = slice(start, start + chunk)
+                loss = _fused_chunk(
+                    spec,
+                    flat_pred[part],
+                    flat_target[part],
+                    None if flat_source is None else flat_source[part],
+                    None if flat_mask is None else flat_mask[part],
+                    None if grad_pred is None else grad_pred[part],
+                    None if grad_source is None else grad_source[part],
+                )
+                if per_element is not None:
+                    per_element[part] = loss
+                else:
+                    total += loss.sum()
+        ctx.shapes = (shape, None if source is None else source.shape)
+        ctx.save_for_backward(grad_pred, grad_source, inv_count)
+        if per_element is not None:
+            return per_element.view(shape)
+        return total * inv_count if inv_count is not None else total
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out):
-        grad_pred, grad_source = ctx.saved_tensors
+        grad_pred, grad_source, inv_count = ctx.saved_tensors
+        shape, source_shape = ctx.shapes
+        if inv_count is not None:  # "mean": a scalar times a scalar, no full-size work
+            grad_out = grad_out * inv_count
+        if grad_out.dim() > 0:
+            grad_out = grad_out.reshape(-1)
         g_pred = g_target = g_source = None
         if grad_pred is not None:
-            g = grad_out * grad_pred
-            if ctx.needs_input_grad[0]:
-                g_pred = g.sum_to_size(ctx.pred_shape)
-            if ctx.needs_input_grad[1]:
-                g_target = g.neg().sum_to_size(ctx.pred_shape)
+            g = (grad_pred * grad_out).view(shape)
+            g_pred = g if ctx.needs_input_grad[0] else None
+            g_target = g.neg() if ctx.needs_input_grad[1] else None
         if grad_source is not None:
-            g_source = (grad_out * grad_source).sum_to_size(ctx.source_shape)
+            g_source = (grad_source * grad_out).view(shape).sum_to_size(source_shape)
         return g_pred, g_target, g_source, None, None
 
 
-def _fused_forward(
+def _valid_mask(target: Tensor, mask: Tensor | None) -> Tensor:
+    """Bool (bool mask) or float (weights) validity of a chunk; NaN / inf targets are invalid."""
+    finite = target.abs() < math.inf  # False for NaN and +-inf; cheaper than isfinite
+    if mask is None:
+        return finite
+    if mask.dtype == torch.bool:
+        return finite.logical_and_(mask)
+    return torch.where(finite, mask, 0.0)
+
+
+def _valid_count(target: Tensor, mask: Tensor | None, chunk: int) -> Tensor:
+    total = torch.zeros((), dtype=target.dtype, device=target.device)
+    for start in range(0, target.numel(), chunk):
+        part = slice(start, start + chunk)
+        valid = _valid_mask(target[part], None if mask is None else mask[part])
+        total += valid.sum(dtype=target.dtype)
+    return total
+
+
+def _fused_chunk(
+    spec: _KernelSpec,
     pred: Tensor,
     target: Tensor,
     source: Tensor | None,
-    weight: Tensor,
-    spec: _KernelSpec,
-    *,
-    need_pred: bool,
-    need_source: bool,
-) -> tuple[Tensor, Tensor | None, Tensor | None]:
-    diff = torch.sub(pred, target)
-    # Sanitise invalid targets before any other arithmetic: their difference becomes 0.
-    diff.nan_to_num_(nan=0.0, posinf=0.0, neginf=0.0)
+    mask: Tensor | None,
+    grad_pred_out: Tensor | None,
+    grad_source_out: Tensor | None,
+) -> Tensor:
+    """Weighted per-element loss of one chunk; writes the scaled gradients into the outputs."""
+    valid = _valid_mask(target, mask)
+    # Sanitise before any arithmetic: invalid targets contribute a zero difference.
+    diff = torch.where(valid, pred - target, 0.0)
+    weight = valid if valid.dtype != torch.bool else valid.to(pred.dtype)
     squared = spec.kind == _L2
 
     if spec.kind == _PLAIN_L1:
-        grad_pred = torch.sign(diff).mul_(weight) if need_pred else None
-        return diff.abs_().mul_(weight), grad_pred, None
+        if grad_pred_out is not None:
+            torch.mul(torch.sign(diff), weight, out=grad_pred_out)
+        return diff.abs_().mul_(weight)
 
     if spec.from_logits:
         logits = source
@@ -380,15 +446,14 @@ def _fused_forward(
         eps = torch.finfo(source.dtype).eps
         prior_c = source.clamp(eps, 1.0 - eps)
 
-    log_b = spec.variance.log_b(confidence)
+    log_b, scale, grad_log_b = spec.variance.loss_terms(confidence)
     # scale = 1/b (Laplace) or 1/(2 b^2) (Gauss); power = d log(scale) / d log(1/b)
     power = 2.0 if squared else 1.0
-    scale = torch.mul(log_b, -power).exp_()
     if squared:
-        scale.mul_(0.5)
+        scale = scale.square_().mul_(0.5)
     residual = diff.square() if squared else diff.abs()  # rho(y - f)
+    data_term = residual.mul_(scale)
 
-    data_term = residual * scale
     loss = data_term + log_b
     loss.add_(spec.prior.neg_log_prob(prior_c, logits=logits))
     if spec.full:
@@ -396,21 +461,20 @@ def _fused_forward(
         loss.add_(const + spec.prior.log_normalizer)
     loss.mul_(weight)
 
-    grad_pred = None
-    if need_pred:
-        # d/df: -rho'(y - f) * scale; rho' = sign (L1) or 2 (y - f) (L2), here in terms of f - y.
-        grad_pred = (diff.mul_(2.0) if squared else diff.sign_()).mul_(scale).mul_(weight)
+    if grad_pred_out is not None:
+        # d/df = rho'(f - y) * scale, rho' = sign (L1) or 2 (f - y) (L2)
+        slope = diff.mul_(2.0) if squared else diff.sign_()
+        torch.mul(slope.mul_(scale), weight, out=grad_pred_out)
 
-    grad_source = None
-    if need_source:
+    if grad_source_out is not None:
         # d loss / dc = d log b / dc * (1 - power * rho * scale)
-        grad_c = data_term.mul_(-power).add_(1.0).mul_(spec.variance.grad_log_b(confidence))
+        grad_c = data_term.mul_(-power).add_(1.0).mul_(grad_log_b)
         if logits is not None:
             # dc/dl = c (1 - c), with 1 - c = sigmoid(-l) for accuracy near c = 1
             grad_c.mul_(confidence).mul_(torch.sigmoid(-logits))
-        grad_source = grad_c.add_(spec.prior.grad_neg_log_prob(prior_c, logits=logits))
-        grad_source.mul_(weight)
-    return loss, grad_pred, grad_source
+        grad_c.add_(spec.prior.grad_neg_log_prob(prior_c, logits=logits))
+        torch.mul(grad_c, weight, out=grad_source_out)
+    return loss
 
 
 def _shape_error(name: str, arg: str, shape: torch.Size, pred_shape: torch.Size) -> ValueError:

@@ -62,6 +62,15 @@ class VarianceMap(ABC):
             (grad,) = torch.autograd.grad(self.log_b(c).sum(), c)
         return grad
 
+    def loss_terms(self, confidence: Tensor) -> tuple[Tensor, Tensor, Tensor | float]:
+        r""":math:`(\log b,\; 1 / b,\; d \log b / dc)` in one call, as the fused losses need them.
+
+        The default combines :meth:`log_b` and :meth:`grad_log_b`; override it to share work.
+        The derivative may be a Python float when it is constant.
+        """
+        log_b = self.log_b(confidence)
+        return log_b, torch.neg(log_b).exp_(), self.grad_log_b(confidence)
+
 
 class LinearVariance(VarianceMap):
     r"""The paper's linear map :math:`b(c) = a - k c`.
@@ -106,6 +115,11 @@ class LinearVariance(VarianceMap):
 
     def grad_log_b(self, confidence: Tensor) -> Tensor:
         return torch.reciprocal(self(confidence)).mul_(-self.k)
+
+    def loss_terms(self, confidence: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        b = self(confidence)
+        inv_b = torch.reciprocal(b)
+        return b.log_(), inv_b, inv_b * -self.k
 
     def __repr__(self) -> str:
         return f"LinearVariance(k={self.k}, a={self.a})"
@@ -158,6 +172,10 @@ class ExponentialVariance(VarianceMap):
 
     def grad_log_b(self, confidence: Tensor) -> Tensor:
         return torch.full_like(confidence, self._slope)
+
+    def loss_terms(self, confidence: Tensor) -> tuple[Tensor, Tensor, float]:
+        log_b = self.log_b(confidence)
+        return log_b, torch.neg(log_b).exp_(), self._slope
 
     def __repr__(self) -> str:
         return f"ExponentialVariance(b_min={self._b_min}, b_max={self._b_max})"
