@@ -1,0 +1,83 @@
+"""The paper's experiment on a laptop: baseline vs focused loss on synthetic scenes, no data.
+
+Trains the L1 baseline and the focused L1 loss with gamma = 0 and gamma = 1 on FlyingShapes
+(procedural stereo pairs with exact disparity, occlusions and textureless objects), evaluates the
+three models on held-out scenes, with the left-right-consistency confidence as the classical
+comparison and the confidence-guided ensemble, and writes ``report.md`` (table, ROC plot,
+panels) and ``metrics.json``. The budgets are in :data:`focused_stereo.reproduce.CPU_BUDGETS`.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from focused_stereo.config import load_config
+from focused_stereo.evaluate import build_test_set, evaluate
+from focused_stereo.report import format_table
+from focused_stereo.reproduce import CPU_BUDGETS, ablation_grid, train_grid
+
+__all__ = ["DEMO_GAMMAS", "run_demo"]
+
+DEMO_GAMMAS = (0.0, 1.0)
+
+
+def run_demo(
+    out_dir: Path = Path("runs/demo"),
+    *,
+    quick: bool = False,
+    iterations: int | None = None,
+    test_images: int | None = None,
+    device: str = "auto",
+    progress: bool = True,
+) -> dict:
+    """Runs the demo into ``out_dir`` and prints the table; returns the metrics.
+
+    Args:
+        out_dir: output folder; training runs go to ``out_dir/runs/<budget>/``.
+        quick: the small budget (about 2 minutes on 2 cores) instead of the default (about 15).
+        iterations: training steps per model instead of the budget's (small values give a
+            smoke test of the whole pipeline, not a meaningful comparison).
+        test_images: held-out scenes to evaluate instead of the budget's.
+        device: ``"auto"``, ``"cpu"``, ``"cuda"``...
+        progress: show progress bars.
+    """
+    budget_name = "quick" if quick else "default"
+    budget = CPU_BUDGETS[budget_name]
+    if iterations is not None or test_images is not None:
+        budget_name += f"-{iterations or budget.iterations}steps"
+    out_dir = Path(out_dir)
+    overrides = budget.overrides(iterations=iterations, test_images=test_images, device=device)
+    runs = ablation_grid(DEMO_GAMMAS)
+    start = time.perf_counter()
+    checkpoints, seconds = train_grid("cpu-small", runs, out_dir / "runs" / budget_name,
+                                      overrides=overrides, progress=progress)
+    cfg = load_config("cpu-small", overrides=overrides)
+    baseline = runs[0].name
+    steps = cfg.train.iterations
+    notes = (
+        f"Budget '{budget_name}': {steps} steps of batch {cfg.train.batch_size} per model on "
+        f"{cfg.data.size[0]}x{cfg.data.size[1]} FlyingShapes scenes, DispFullNet width "
+        f"{cfg.model.width:g}; training took "
+        + ", ".join(f"{name} {s:.0f} s" for name, s in seconds.items()) + ".",
+        "'+ LRC' rows: the same model's disparity with the left-right-consistency confidence "
+        "(classical comparison). '+ ensemble' rows: the 15 % least-confident pixels of each "
+        "image take the baseline's disparity.",
+    )
+    metrics = evaluate(
+        checkpoints,
+        build_test_set("flying-shapes", None, cfg),
+        dataset_name="flying-shapes (held-out test scenes)",
+        ensemble_with=checkpoints[baseline],
+        lrc=True,
+        device=device,
+        out_dir=out_dir,
+        title="focused-stereo demo: L1 baseline vs focused loss on FlyingShapes",
+        notes=notes,
+        progress=progress,
+    )
+    print()
+    print(format_table(metrics["models"]), end="")
+    print(f"wrote {out_dir / 'report.md'} (table, ROC plot, panels) and "
+          f"{out_dir / 'metrics.json'} in {time.perf_counter() - start:.0f} s")
+    return metrics
