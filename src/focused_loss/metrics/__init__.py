@@ -1,4 +1,9 @@
-"""Evaluation of predicted confidence and of regression accuracy."""
+"""Evaluation of predicted confidence and of regression accuracy.
+
+Per-image curves (:func:`roc_curve`, :func:`sparsification_curve`) are exact and tie-aware;
+:class:`ConfidenceEvaluator` and :class:`RegressionEvaluator` accumulate a dataset in fixed memory
+and merge across processes. Only ``torch`` is required.
+"""
 
 from focused_loss.metrics.confidence import (
     auc,
@@ -11,8 +16,12 @@ from focused_loss.metrics.confidence import (
     roc_curve,
     sparsification_curve,
 )
+from focused_loss.metrics.evaluators import ConfidenceEvaluator, RegressionEvaluator
+from focused_loss.metrics.regression import regression_metrics
 
 __all__ = [
+    "ConfidenceEvaluator",
+    "RegressionEvaluator",
     "auc",
     "auc_ratio",
     "ause",
@@ -20,6 +29,7 @@ __all__ = [
     "default_fractions",
     "optimal_auc",
     "oracle_roc_curve",
+    "regression_metrics",
     "roc_curve",
     "sparsification_curve",
 ]

@@ -1,0 +1,384 @@
+"""Dataset-level accumulators whose state is a handful of sums.
+
+Every state entry is a float64 tensor that is summed over images, so two evaluators merge by
+adding their states, the result does not depend on the order in which images arrive (up to
+float64 rounding of the per-image sums), and data-parallel ranks combine with one
+``all_reduce(SUM)``: call :meth:`all_reduce`, or reduce :meth:`state_tensor` yourself and hand it
+to :meth:`load_state_tensor`. Images without a valid pixel are skipped with a warning and counted
+in ``num_skipped``; they never contribute a NaN.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from focused_loss.metrics.confidence import (
+    _CONVENTIONS,
+    AucConvention,
+    _check_threshold,
+    _grid,
+    as_images,
+    auc,
+    auc_ratio,
+    default_densities,
+    optimal_auc,
+    top_means,
+)
+from focused_loss.metrics.regression import absolute_errors, bad_key, check_thresholds
+
+
+class _SummedState:
+    """State as named float64 tensors that add up over images."""
+
+    def __init__(self, device: torch.device | str | None) -> None:
+        self._device = None if device is None else torch.device(device)
+        self._state: dict[str, Tensor] | None = None
+
+    def _zero_state(self, device: torch.device) -> dict[str, Tensor]:
+        raise NotImplementedError
+
+    def _config(self) -> dict[str, Tensor]:
+        """Settings two states must share to be merged (stored in :meth:`state_dict`)."""
+        raise NotImplementedError
+
+    def _ensure_state(self, device: torch.device) -> dict[str, Tensor]:
+        if self._state is None:
+            self._state = self._zero_state(self._device or device)
+        return self._state
+
+    @property
+    def device(self) -> torch.device:
+        """Where the state lives: the constructor's ``device``, else the first input's."""
+        if self._state is not None:
+            return next(iter(self._state.values())).device
+        return self._device or torch.device("cpu")
+
+    def reset(self) -> None:
+        """Forget every image seen."""
+        self._state = None
+
+    def state_dict(self) -> dict[str, Tensor]:
+        """The sums (float64 tensors on :attr:`device`) plus the settings they depend on."""
+        state = self._ensure_state(self.device)
+        return {**{k: v.clone() for k, v in state.items()}, **self._config()}
+
+    def load_state_dict(self, state_dict: dict[str, Tensor]) -> None:
+        """Replace the state by a :meth:`state_dict` of an evaluator with equal settings."""
+        self._check_config(state_dict)
+        zero = self._zero_state(self.device)
+        missing = set(zero) - set(state_dict)
+        if missing:
+            raise ValueError(f"state_dict lacks {sorted(missing)}")
+        for name, value in zero.items():
+            if state_dict[name].shape != value.shape:
+                raise ValueError(f"state {name!r} has shape {tuple(state_dict[name].shape)}, "
+                                 f"expected {tuple(value.shape)}")
+        self._state = {name: state_dict[name].to(self.device, torch.float64).clone()
+                       for name in zero}
+
+    def merge(self, other: _SummedState) -> _SummedState:
+        """Add the images ``other`` has seen to this evaluator (in place); returns ``self``."""
+        if type(other) is not type(self):
+            raise ValueError(f"cannot merge {type(other).__name__} into {type(self).__name__}")
+        self._check_config(other._config())
+        state = self._ensure_state(other.device)
+        for name, value in other._ensure_state(other.device).items():
+            state[name] += value.to(state[name].device)
+        return self
+
+    def state_tensor(self) -> Tensor:
+        """All sums concatenated into one flat float64 tensor (for a single ``all_reduce``)."""
+        return torch.cat([v.reshape(-1) for v in self._ensure_state(self.device).values()])
+
+    def load_state_tensor(self, flat: Tensor) -> None:
+        """Inverse of :meth:`state_tensor`, e.g. after summing it over ranks."""
+        state = self._ensure_state(self.device)
+        total = sum(v.numel() for v in state.values())
+        if flat.ndim != 1 or flat.numel() != total:
+            raise ValueError(f"expected a flat tensor of {total} values, got {tuple(flat.shape)}")
+        offset = 0
+        for name, value in state.items():
+            state[name] = flat[offset:offset + value.numel()].view_as(value).to(value).clone()
+            offset += value.numel()
+
+    def all_reduce(self, group=None) -> None:
+        """Sum the state over the ranks of ``torch.distributed`` (in place, a collective call).
+
+        The flat state travels on :attr:`device`; with NCCL that must be the rank's GPU (pass
+        ``device=`` to the constructor so ranks that saw no image agree).
+        """
+        flat = self.state_tensor()
+        torch.distributed.all_reduce(flat, op=torch.distributed.ReduceOp.SUM, group=group)
+        self.load_state_tensor(flat)
+
+    def _check_config(self, config: dict[str, Tensor]) -> None:
+        for name, mine in self._config().items():
+            theirs = config.get(name)
+            if theirs is None:
+                raise ValueError(f"state lacks the setting {name!r}")
+            theirs = torch.as_tensor(theirs, dtype=mine.dtype).cpu()
+            if theirs.shape != mine.shape or not torch.equal(theirs, mine):
+                raise ValueError(f"setting {name!r} differs: {theirs.tolist()} vs {mine.tolist()}")
+
+    def _warn_skipped(self, skipped: int) -> None:
+        if skipped:
+            warnings.warn(f"{skipped} image(s) without a valid pixel skipped", RuntimeWarning,
+                          stacklevel=4)  # the caller of update()
+
+    @staticmethod
+    def _count(state: dict[str, Tensor], name: str) -> int:
+        return int(round(float(state[name])))
+
+
+class ConfidenceEvaluator(_SummedState):
+    r"""The paper's confidence metrics over a dataset, in fixed memory.
+
+    Per image it records the exact tie-aware (``"average"``) AUC of :func:`roc_curve`, the
+    full-density error rate ``eps`` and the optimal AUC (closed form, and the empirical optimum
+    of the oracle ``-error``). Pooled over all pixels it keeps a histogram of
+    ``(confidence bin) -> (pixels, wrong pixels)`` from which it draws the whole-dataset ROC.
+
+    Histogram: ``num_bins`` bins (default 65536) uniform in ``logit(c)`` on ``[-17, 17]``, so
+    bins are fine near 0 and 1 where sigmoid outputs crowd; values beyond the range (only
+    ``c < 4e-8`` or ``c > 1 - 4e-8``; float32 has just one value, 1.0, above it) share the end
+    bins. The binned curve is exactly the tie-aware curve of the bin-quantised confidence. Versus
+    the exact curve of the raw confidences it errs at density ``p`` by at most
+    ``max(min(m, w) - m w / g, m w / g - max(0, m - g + w)) / n``, where the cut takes ``m`` of
+    the ``g`` pixels (``w`` of them wrong) of the bin it falls in and ``n = round(p N)``; the
+    bound is at most ``g / (4 n)`` and is returned per density as ``"roc_bound"``.
+
+    ``compute()`` returns floats / lists:
+
+    - ``"auc_avr"``: mean per-image AUC (the paper's AUC_avr); ``"auc_opt"``: mean per-image
+      closed-form optimum; ``"ratio"``: ``auc_opt / auc_avr`` (the paper's ratio);
+    - ``"auc_opt_pooled"`` / ``"ratio_pooled"``: the same from the pooled error rate;
+      ``"auc_opt_empirical"``: mean per-image AUC of the oracle curve on the density grid;
+    - ``"error_rate"``: pooled full-density error rate; ``"error_rate_mean"``: its per-image
+      mean;
+    - ``"densities"``, ``"roc"`` (whole-dataset binned curve), ``"roc_bound"``,
+      ``"auc_pooled"`` (AUC of ``"roc"``);
+    - ``"num_images"``, ``"num_skipped"``, ``"num_pixels"``.
+
+    Args:
+        threshold: a pixel is wrong when ``error > threshold``.
+        densities: the density grid, default 0.05, ..., 1.00.
+        convention: AUC convention of :func:`auc` (``"densities"``, the paper's, or
+            ``"from_zero"``).
+        num_bins: histogram bins of the whole-dataset curve.
+        device: where the state lives; default the device of the first update.
+
+    Shape:
+        ``update(confidence, error, mask=None)``: ``[H, W]`` is one image; a tensor with 3 or
+        more dimensions is a batch whose leading dimension indexes images (``[1, H, W]``,
+        ``[B, H, W]``, ``[B, 1, H, W]``). ``confidence`` in ``[0, 1]`` (higher = more
+        confident), ``error = |prediction - target|`` (non-finite = invalid), ``mask`` bool.
+
+    Example:
+        >>> ev = ConfidenceEvaluator(threshold=1.0)
+        >>> ev.update(torch.rand(2, 1, 8, 8), 2 * torch.rand(2, 1, 8, 8))
+        >>> sorted(ev.compute())[:3]
+        ['auc_avr', 'auc_opt', 'auc_opt_empirical']
+    """
+
+    LOGIT_RANGE = 17.0
+
+    def __init__(
+        self,
+        threshold: float = 1.0,
+        *,
+        densities=None,
+        convention: AucConvention = "densities",
+        num_bins: int = 65536,
+        device: torch.device | str | None = None,
+    ) -> None:
+        super().__init__(device)
+        _check_threshold(threshold)
+        if convention not in _CONVENTIONS:
+            raise ValueError(f"convention must be one of {_CONVENTIONS}, got {convention!r}")
+        if num_bins < 1:
+            raise ValueError(f"num_bins must be >= 1, got {num_bins}")
+        self.threshold = float(threshold)
+        self.densities = _grid(densities, default_densities(), name="densities", low_open=True)
+        self.convention = convention
+        self.num_bins = int(num_bins)
+
+    def _config(self) -> dict[str, Tensor]:
+        return {
+            "threshold": torch.tensor(self.threshold, dtype=torch.float64),
+            "densities": self.densities.clone(),
+            "convention": torch.tensor(_CONVENTIONS.index(self.convention)),
+            "num_bins": torch.tensor(self.num_bins),
+        }
+
+    def _zero_state(self, device: torch.device) -> dict[str, Tensor]:
+        scalars = ("num_images", "num_skipped", "num_pixels", "num_wrong", "sum_auc",
+                   "sum_error_rate", "sum_auc_opt", "sum_auc_opt_empirical")
+        state = {name: torch.zeros((), dtype=torch.float64, device=device) for name in scalars}
+        for name in ("hist_count", "hist_wrong"):
+            state[name] = torch.zeros(self.num_bins, dtype=torch.float64, device=device)
+        return state
+
+    def bin_index(self, confidence: Tensor) -> Tensor:
+        """Histogram bin (int64, ascending with confidence) of each confidence in ``[0, 1]``."""
+        limit = self.LOGIT_RANGE
+        scaled = (confidence.double().logit().clamp(-limit, limit) + limit) / (2 * limit)
+        return (scaled * self.num_bins).floor().clamp(0, self.num_bins - 1).to(torch.int64)
+
+    @torch.no_grad()
+    def update(self, confidence: Tensor, error: Tensor, mask: Tensor | None = None) -> None:
+        """Add one image (``[H, W]``) or a batch (leading dimension = images)."""
+        conf, err, image, num_images = as_images(confidence, error, mask, per_image=True)
+        valid = image < num_images
+        if bool(((conf < 0) | (conf > 1)).logical_and(valid).any()):
+            raise ValueError("ConfidenceEvaluator needs confidence in [0, 1] at valid pixels")
+        state = self._ensure_state(conf.device)
+        grid = self.densities.to(conf.device)
+        wrong = err > self.threshold
+        rates, num_valid = top_means(conf, wrong, image, num_images, grid, "average")
+        seen = num_valid > 0
+        total = num_valid.double()
+        num_wrong = torch.bincount(image, weights=wrong.double(), minlength=num_images + 1)
+        eps = num_wrong[:num_images] / total.clamp(min=1)
+        ranks = torch.floor(grid * total.unsqueeze(1) + 0.5).clamp(min=1)
+        ranks = ranks.minimum(total.clamp(min=1).unsqueeze(1))
+        oracle = (ranks - (total - num_wrong[:num_images]).unsqueeze(1)).clamp(min=0) / ranks
+        per_image = {
+            "sum_auc": auc(rates, grid, convention=self.convention),
+            "sum_error_rate": eps,
+            "sum_auc_opt": optimal_auc(eps),
+            "sum_auc_opt_empirical": auc(oracle, grid, convention=self.convention),
+        }
+        for name, values in per_image.items():
+            state[name] += torch.where(seen, values, 0).sum().to(state[name].device)
+        num_seen = int(seen.sum())
+        state["num_images"] += num_seen
+        state["num_skipped"] += num_images - num_seen
+        state["num_pixels"] += float(total.sum())
+        state["num_wrong"] += float(num_wrong[:num_images].sum())
+        bins = torch.where(valid, self.bin_index(conf), self.num_bins)  # invalid: extra bin
+        pairs = torch.bincount(bins * 2 + wrong, minlength=2 * self.num_bins + 2)[:-2]
+        pairs = pairs.view(self.num_bins, 2).to(state["hist_count"].device, torch.float64)
+        state["hist_count"] += pairs.sum(1)
+        state["hist_wrong"] += pairs[:, 1]
+        self._warn_skipped(num_images - num_seen)
+
+    def binned_curve(self) -> tuple[Tensor, Tensor]:
+        """Whole-dataset ROC from the histogram and its per-density error bound (float64)."""
+        state = self._ensure_state(self.device)
+        counts = state["hist_count"].flip(0)  # most confident bin first
+        wrong = state["hist_wrong"].flip(0)
+        cum_counts, cum_wrong = counts.cumsum(0), wrong.cumsum(0)
+        total = cum_counts[-1]
+        grid = self.densities.to(counts.device)
+        ranks = torch.floor(grid * total + 0.5).clamp(min=1).minimum(total.clamp(min=1))
+        cut = torch.searchsorted(cum_counts, ranks).clamp(max=self.num_bins - 1)
+        group, group_wrong = counts[cut], wrong[cut]
+        taken = ranks - (cum_counts[cut] - group)
+        share = taken * group_wrong / group.clamp(min=1)
+        curve = (cum_wrong[cut] - group_wrong + share) / ranks
+        most = torch.minimum(taken, group_wrong) - share
+        least = share - (taken - group + group_wrong).clamp(min=0)
+        return curve, torch.maximum(most, least).clamp(min=0) / ranks
+
+    def compute(self) -> dict[str, float | int | list[float]]:
+        """The metrics over every image seen (see the class docstring for the keys)."""
+        state = self._ensure_state(self.device)
+        num_images = self._count(state, "num_images")
+        if num_images == 0:
+            raise RuntimeError("no image with a valid pixel has been added")
+        auc_avr = float(state["sum_auc"]) / num_images
+        auc_opt = float(state["sum_auc_opt"]) / num_images
+        error_rate = float(state["num_wrong"]) / float(state["num_pixels"])
+        auc_opt_pooled = optimal_auc(min(max(error_rate, 0.0), 1.0))
+        curve, bound = self.binned_curve()
+        return {
+            "auc_avr": auc_avr,
+            "auc_opt": auc_opt,
+            "auc_opt_pooled": auc_opt_pooled,
+            "auc_opt_empirical": float(state["sum_auc_opt_empirical"]) / num_images,
+            "ratio": auc_ratio(auc_opt, auc_avr),
+            "ratio_pooled": auc_ratio(auc_opt_pooled, auc_avr),
+            "error_rate": error_rate,
+            "error_rate_mean": float(state["sum_error_rate"]) / num_images,
+            "densities": self.densities.tolist(),
+            "roc": curve.tolist(),
+            "roc_bound": bound.tolist(),
+            "auc_pooled": float(auc(curve, self.densities.to(curve.device),
+                                    convention=self.convention)),
+            "num_images": num_images,
+            "num_skipped": self._count(state, "num_skipped"),
+            "num_pixels": self._count(state, "num_pixels"),
+        }
+
+
+class RegressionEvaluator(_SummedState):
+    """EPE and bad-t rates over a dataset, pooled and per-image mean.
+
+    ``compute()`` returns ``"epe"`` and ``"bad{t}"`` (e.g. ``"bad3.0"``) pooled over all valid
+    pixels (equal to :func:`regression_metrics` on all images at once), the per-image means
+    ``"epe_per_image"`` and ``"bad{t}_per_image"``, and ``"num_images"``, ``"num_skipped"``,
+    ``"num_pixels"``. Validity and shapes as in :func:`regression_metrics` and
+    :class:`ConfidenceEvaluator` (``[H, W]`` one image, leading dimension of a batch = images).
+    """
+
+    def __init__(
+        self, thresholds: Sequence[float] = (1.0, 3.0, 5.0), *,
+        device: torch.device | str | None = None,
+    ) -> None:
+        super().__init__(device)
+        self.thresholds = check_thresholds(thresholds)
+
+    def _config(self) -> dict[str, Tensor]:
+        return {"thresholds": torch.tensor(self.thresholds, dtype=torch.float64)}
+
+    def _zero_state(self, device: torch.device) -> dict[str, Tensor]:
+        state = {name: torch.zeros((), dtype=torch.float64, device=device)
+                 for name in ("num_images", "num_skipped", "num_pixels", "sum_error",
+                              "sum_epe")}
+        for name in ("num_bad", "sum_bad_rate"):
+            state[name] = torch.zeros(len(self.thresholds), dtype=torch.float64, device=device)
+        return state
+
+    @torch.no_grad()
+    def update(self, pred: Tensor, target: Tensor, mask: Tensor | None = None) -> None:
+        """Add one image (``[H, W]``) or a batch (leading dimension = images)."""
+        num_images = pred.shape[0] if pred.ndim >= 3 else 1
+        error, valid = absolute_errors(pred, target, mask, num_images=num_images)
+        state = self._ensure_state(pred.device)
+        count = valid.sum(1).double()
+        seen = count > 0
+        limits = torch.tensor(self.thresholds, dtype=torch.float64, device=error.device)
+        bad = (error.unsqueeze(1) > limits.view(1, -1, 1)).sum(2).double()  # [B, T]
+        per_pixel = count.clamp(min=1)
+        device = state["sum_epe"].device
+        state["num_pixels"] += count.sum().to(device)
+        state["sum_error"] += error.sum().to(device)
+        state["num_bad"] += bad.sum(0).to(device)
+        state["sum_epe"] += torch.where(seen, error.sum(1) / per_pixel, 0).sum().to(device)
+        state["sum_bad_rate"] += (bad / per_pixel.unsqueeze(1)).sum(0).to(device)
+        num_seen = int(seen.sum())
+        state["num_images"] += num_seen
+        state["num_skipped"] += num_images - num_seen
+        self._warn_skipped(num_images - num_seen)
+
+    def compute(self) -> dict[str, float | int]:
+        """The metrics over every image seen."""
+        state = self._ensure_state(self.device)
+        num_images = self._count(state, "num_images")
+        if num_images == 0:
+            raise RuntimeError("no image with a valid pixel has been added")
+        pixels = float(state["num_pixels"])
+        result: dict[str, float | int] = {"epe": float(state["sum_error"]) / pixels}
+        for t, num_bad in zip(self.thresholds, state["num_bad"].tolist(), strict=True):
+            result[bad_key(t)] = num_bad / pixels
+        result["epe_per_image"] = float(state["sum_epe"]) / num_images
+        for t, rate in zip(self.thresholds, state["sum_bad_rate"].tolist(), strict=True):
+            result[bad_key(t) + "_per_image"] = rate / num_images
+        result["num_images"] = num_images
+        result["num_skipped"] = self._count(state, "num_skipped")
+        result["num_pixels"] = int(round(pixels))
+        return result
