@@ -1,0 +1,59 @@
+"""Sphinx configuration for the focused-loss documentation.
+
+Figures are drawn at build time by ``make_figures.py`` with the library's own code, so they always
+show what the installed version computes.
+"""
+
+import sys
+from pathlib import Path
+
+DOCS_DIR = Path(__file__).resolve().parent
+sys.path.insert(0, str(DOCS_DIR))
+
+import make_figures  # noqa: E402  (needs the path above)
+
+project = "focused-loss"
+author = "focused-loss contributors"
+copyright = "2026, focused-loss contributors"
+
+extensions = [
+    "sphinx.ext.autodoc",
+    "sphinx.ext.napoleon",
+    "sphinx.ext.mathjax",
+    "sphinx.ext.doctest",
+    "sphinx.ext.viewcode",
+    "myst_parser",
+]
+
+source_suffix = {".rst": "restructuredtext", ".md": "markdown"}
+exclude_patterns = ["_build", "_generated"]
+templates_path = []
+html_static_path = ["_static"]
+html_theme = "alabaster"
+html_title = "focused-loss"
+
+# BENCHMARKS.md is written to read well on a code host: its relative links point at repository
+# files, not at documents, and its heading levels follow that page alone.
+suppress_warnings = ["myst.xref_missing", "myst.header"]
+
+autodoc_member_order = "bysource"
+autodoc_typehints = "description"
+autodoc_default_options = {"members": True, "show-inheritance": True}
+napoleon_google_docstring = True
+napoleon_numpy_docstring = False
+napoleon_use_rtype = False
+
+math_number_all = False
+
+doctest_global_setup = """
+import torch
+torch.manual_seed(0)
+"""
+
+
+def _draw_figures(app):
+    make_figures.main(DOCS_DIR / "_generated")
+
+
+def setup(app):
+    app.connect("builder-inited", _draw_figures)
