@@ -114,15 +114,16 @@ class DisparityEvaluator:
         obj_map: Tensor | None = None,
     ) -> None:
         """Adds one image or a batch of images (see Shape)."""
-        pred = _as_batch(prediction).double()
-        gt = _as_batch(target).double()
-        if pred.shape != gt.shape:
+        for name, other in (("valid", valid), ("obj_map", obj_map)):
+            if other is not None and other.shape != target.shape:
+                raise ValueError(f"{name} {tuple(other.shape)} does not match target "
+                                 f"{tuple(target.shape)}")
+        if prediction.shape != target.shape:
             raise ValueError(f"prediction {tuple(prediction.shape)} and target "
                              f"{tuple(target.shape)} differ in shape")
+        pred = _as_batch(prediction).double()
+        gt = _as_batch(target).double()
         mask = torch.ones_like(gt, dtype=torch.bool) if valid is None else _as_batch(valid).bool()
-        if mask.shape != gt.shape:
-            raise ValueError(f"valid {tuple(valid.shape)} does not match target "
-                             f"{tuple(target.shape)}")
         # Zero the error outside the mask before any comparison, so invalid (inf, nan) ground
         # truth never reaches a sum.
         error = torch.where(mask, (pred - gt).abs(), torch.zeros_like(gt))

@@ -1,0 +1,46 @@
+"""Confidence-guided ensemble: exact fraction (ties included), least-confident pixels, per image."""
+
+import pytest
+import torch
+from focused_stereo.ensemble import confidence_guided_ensemble, least_confident_mask
+
+
+@pytest.mark.parametrize("fraction, expected", [(0.15, 15), (0.0, 0), (1.0, 100), (0.155, 16)])
+def test_exact_count_even_when_every_confidence_ties(fraction, expected):
+    confidence = torch.full((2, 1, 10, 10), 0.5)
+    mask = least_confident_mask(confidence, fraction)
+    assert mask.shape == confidence.shape
+    assert mask.reshape(2, -1).sum(1).tolist() == [expected, expected]
+
+
+def test_replaces_the_least_confident_pixels_of_each_image():
+    gen = torch.Generator().manual_seed(0)
+    confidence = torch.rand(3, 1, 6, 7, generator=gen)
+    disparity = torch.zeros(3, 1, 6, 7)
+    fallback = torch.ones(3, 1, 6, 7)
+    out = confidence_guided_ensemble(disparity, confidence, fallback, fraction=0.15)
+    for i in range(3):
+        replaced = out[i] == 1
+        assert int(replaced.sum()) == round(0.15 * 42)  # 6.3 -> 6
+        assert confidence[i][replaced].max() < confidence[i][~replaced].min()
+
+
+def test_ties_broken_deterministically_by_pixel_order():
+    confidence = torch.tensor([[0.2, 0.1, 0.1, 0.1, 0.9]])
+    assert least_confident_mask(confidence, 0.4).tolist() == [[False, True, True, False, False]]
+
+
+def test_kept_pixels_keep_their_own_disparity():
+    disparity = torch.tensor([[[[1.0, 2.0], [3.0, 4.0]]]])
+    confidence = torch.tensor([[[[0.9, 0.2], [0.8, 0.7]]]])
+    fallback = torch.full_like(disparity, -1.0)
+    out = confidence_guided_ensemble(disparity, confidence, fallback, fraction=0.5)
+    assert out.flatten().tolist() == [1.0, -1.0, 3.0, -1.0]
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="fraction"):
+        least_confident_mask(torch.rand(4, 4), 1.5)
+    with pytest.raises(ValueError, match="one shape"):
+        confidence_guided_ensemble(torch.zeros(1, 1, 2, 2), torch.zeros(1, 1, 2, 3),
+                                   torch.zeros(1, 1, 2, 2))
