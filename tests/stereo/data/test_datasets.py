@@ -197,11 +197,11 @@ def test_transform_generator_depends_on_seed_index_epoch_only(trees):
     crop = T.RandomCrop((3, 4))
     data = FlyingThings3D(root, transform=crop, seed=5)
     first = [data[i].left for i in range(4)]
-    assert all(torch.equal(a, b) for a, b in zip(first, [data[i].left for i in (0, 1, 2, 3)]))
+    assert all(torch.equal(a, b) for a, b in zip(first, [data[i].left for i in (0, 1, 2, 3)], strict=True))
     assert torch.equal(data[3].left, first[3])  # order of access does not matter
     data.set_epoch(1)
     second = [data[i].left for i in range(4)]
-    assert any(not torch.equal(a, b) for a, b in zip(first, second))
+    assert any(not torch.equal(a, b) for a, b in zip(first, second, strict=True))
     other_seed = FlyingThings3D(root, transform=crop, seed=6)
     assert any(not torch.equal(other_seed[i].left, first[i]) for i in range(4))
     data.set_epoch(0)
@@ -216,8 +216,8 @@ def test_new_dataset_is_a_few_lines(tmp_path):
             lefts, rights = sorted(self.root.glob("*_L.png")), sorted(self.root.glob("*_R.png"))
             pairs = self.match_pairs(lefts, rights, key=lambda p: p.name[:-6])
             return [
-                PairFiles(l.name[:-6], l, r, l.with_name(l.name[:-6] + ".pfm"), {})
-                for l, r in pairs
+                PairFiles(left.name[:-6], left, right, left.with_name(left.name[:-6] + ".pfm"), {})
+                for left, right in pairs
             ]
 
     with pytest.raises(FileNotFoundError, match="_L.png"):
