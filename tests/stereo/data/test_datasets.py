@@ -197,7 +197,7 @@ def test_transform_generator_depends_on_seed_index_epoch_only(trees):
     crop = T.RandomCrop((3, 4))
     data = FlyingThings3D(root, transform=crop, seed=5)
     first = [data[i].left for i in range(4)]
-    assert all(torch.equal(a, b) for a, b in zip(first, [data[i].left for i in (0, 1, 2, 3)], strict=True))
+    assert all(torch.equal(data[i].left, first[i]) for i in range(4))
     assert torch.equal(data[3].left, first[3])  # order of access does not matter
     data.set_epoch(1)
     second = [data[i].left for i in range(4)]
