@@ -75,7 +75,8 @@ class DataConfig:
         length: number of FlyingShapes training scenes.
         val_length: number of FlyingShapes validation scenes.
         max_disparity: largest FlyingShapes disparity in pixels.
-        difficulty: FlyingShapes scene difficulty.
+        difficulty: FlyingShapes scene difficulty: a preset name (``"easy"``, ``"medium"``...,
+            see ``focused_stereo.flying_shapes.available_difficulties()``) or a level in [0, 1].
     """
 
     dataset: str = "flying-shapes"
@@ -92,18 +93,20 @@ class DataConfig:
     length: int = 1024
     val_length: int = 64
     max_disparity: float = 16.0
-    difficulty: float = 0.5
+    difficulty: str = "medium"
 
 
 @dataclass
 class ModelConfig:
-    """DispFullNet shape (its confidence heads follow from the loss).
+    """The network (its confidence heads follow from the loss).
 
     Attributes:
+        name: registered model name (``focused_stereo.build.available_models()``).
         width: channel multiplier (1.0 is the published network).
         max_displacement: correlation range at 1/4 resolution (40 is +-160 px at full resolution).
     """
 
+    name: str = "dispfullnet"
     width: float = 1.0
     max_displacement: int = 40
 
@@ -118,6 +121,7 @@ class LossConfig:
         gamma: exponent of the power prior ``p(c) ~ c**gamma``.
         k: slope of the variance map ``b(c) = a - k * c``.
         a: intercept of the variance map (``a > k`` keeps ``b > 0``).
+        alpha, beta: parameters of the ``"beta"`` prior ``p(c) ~ c**(alpha-1) (1-c)**(beta-1)``.
         weight_schedule: ``[step, weights]`` pairs, weights finest scale first; from ``step`` on
             (until the next pair) the scales are weighted by ``weights``. The first step is 0.
     """
@@ -127,6 +131,8 @@ class LossConfig:
     gamma: float = 1.0
     k: float = 4.0
     a: float = 5.0
+    alpha: float = 2.0
+    beta: float = 1.0
     weight_schedule: list[tuple[int, list[float]]] = field(
         default_factory=lambda: [(step, list(w)) for step, w in PAPER_WEIGHT_SCHEDULE]
     )
@@ -452,6 +458,8 @@ def _validate(cfg: TrainConfig) -> None:
     _check(
         math.isfinite(loss.a) and loss.a > loss.k, "loss.a", f"finite and > loss.k={loss.k}", loss.a
     )
+    _check(loss.alpha > 0, "loss.alpha", "> 0", loss.alpha)
+    _check(loss.beta > 0, "loss.beta", "> 0", loss.beta)
     schedule = loss.weight_schedule
     _check(
         len(schedule) > 0 and schedule[0][0] == 0,

@@ -1,0 +1,267 @@
+"""Build the model, the datasets and the loss of a :class:`~focused_stereo.config.TrainConfig`.
+
+Each name in a config resolves through an explicit registry below (``available_models()``,
+``available_datasets()``, ``available_losses()``); an unknown name raises
+:class:`~focused_stereo.errors.ConfigError` listing the known ones. Adding a dataset or a loss is
+one entry in its registry.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import TypeVar
+
+import torch
+from torch import nn
+from torch.utils.data import Dataset, Subset
+
+from focused_loss import (
+    BetaPrior,
+    FocusedL1,
+    FocusedL2,
+    LinearVariance,
+    MaskedL1,
+    MultiScaleLoss,
+    PowerPrior,
+    Prior,
+    UniformPrior,
+)
+from focused_stereo import transforms as T
+from focused_stereo.config import DataConfig, LossConfig, TrainConfig
+from focused_stereo.datasets import KITTI2015, FlyingThings3D, StereoDataset, StereoSample
+from focused_stereo.errors import ConfigError, DatasetError
+from focused_stereo.flying_shapes import FlyingShapes, available_difficulties
+from focused_stereo.models import DispFullNet
+
+__all__ = [
+    "NUM_SCALES",
+    "available_datasets",
+    "available_losses",
+    "available_models",
+    "available_priors",
+    "build_dataset",
+    "build_loss",
+    "build_model",
+    "uses_confidence",
+]
+
+NUM_SCALES = 7  # DispFullNet predicts at 1/1 ... 1/64
+
+
+V = TypeVar("V")
+
+
+def _lookup(registry: Mapping[str, V], name: str, key: str) -> V:
+    if name not in registry:
+        raise ConfigError(f"unknown {key} '{name}'; available: {', '.join(sorted(registry))}")
+    return registry[name]
+
+
+# -- models ------------------------------------------------------------------------------------
+ModelFactory = Callable[[TrainConfig, bool, "torch.Generator | None"], nn.Module]
+
+_MODELS: dict[str, ModelFactory] = {
+    "dispfullnet": lambda cfg, confidence, generator: DispFullNet(
+        width=cfg.model.width,
+        confidence=confidence,
+        max_displacement=cfg.model.max_displacement,
+        generator=generator,
+    ),
+}
+
+
+def available_models() -> list[str]:
+    return sorted(_MODELS)
+
+
+def build_model(cfg: TrainConfig, *, generator: torch.Generator | None = None) -> nn.Module:
+    """The configured network, with confidence heads when the loss needs them.
+
+    Args:
+        cfg: the configuration (``model`` section; ``loss.name`` decides the heads).
+        generator: random generator of the initialisation (``None``: torch's global one).
+    """
+    factory = _lookup(_MODELS, cfg.model.name, "model.name")
+    return factory(cfg, uses_confidence(cfg), generator)
+
+
+# -- losses ------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class _LossEntry:
+    """How to build the per-scale loss of one ``loss.name``, and whether it needs confidence."""
+
+    factory: Callable[[LossConfig, str], nn.Module]
+    confidence: bool
+
+
+_PRIORS: dict[str, Callable[[LossConfig], Prior]] = {
+    "power": lambda loss: PowerPrior(gamma=loss.gamma),
+    "uniform": lambda loss: UniformPrior(),
+    "beta": lambda loss: BetaPrior(alpha=loss.alpha, beta=loss.beta),
+}
+
+
+def _prior(loss: LossConfig) -> Prior:
+    return _lookup(_PRIORS, loss.prior, "loss.prior")(loss)
+
+
+_LOSSES: dict[str, _LossEntry] = {
+    "l1": _LossEntry(lambda loss, reduction: MaskedL1(reduction=reduction), confidence=False),
+    "focused-l1": _LossEntry(
+        lambda loss, reduction: FocusedL1(
+            variance=LinearVariance(k=loss.k, a=loss.a), prior=_prior(loss), reduction=reduction
+        ),
+        confidence=True,
+    ),
+    "focused-l2": _LossEntry(
+        lambda loss, reduction: FocusedL2(
+            variance=LinearVariance(k=loss.k, a=loss.a), prior=_prior(loss), reduction=reduction
+        ),
+        confidence=True,
+    ),
+}
+
+
+def available_losses() -> list[str]:
+    return sorted(_LOSSES)
+
+
+def available_priors() -> list[str]:
+    return sorted(_PRIORS)
+
+
+def uses_confidence(cfg: TrainConfig) -> bool:
+    """Whether ``cfg.loss.name`` trains confidence heads (the baseline ``l1`` does not)."""
+    return _lookup(_LOSSES, cfg.loss.name, "loss.name").confidence
+
+
+def build_loss(cfg: TrainConfig, *, reduction: str = "mean") -> MultiScaleLoss:
+    """The multi-scale loss with the weights of step 0 of ``loss.weight_schedule``.
+
+    Args:
+        cfg: the configuration (``loss`` section).
+        reduction: reduction of each scale's loss (training uses ``"sum"`` and normalises by the
+            valid-pixel counts of all processes itself).
+    """
+    entry = _lookup(_LOSSES, cfg.loss.name, "loss.name")
+    weights = cfg.loss.weight_schedule[0][1]
+    if len(weights) != NUM_SCALES:
+        raise ConfigError(
+            f"config key 'loss.weight_schedule' needs {NUM_SCALES} weights per step (finest "
+            f"scale first), got {len(weights)}"
+        )
+    return MultiScaleLoss(entry.factory(cfg.loss, reduction), weights=weights)
+
+
+# -- datasets ----------------------------------------------------------------------------------
+DatasetFactory = Callable[[DataConfig, str, "T.Transform | None", int, bool], StereoDataset]
+
+
+def _root(data: DataConfig) -> str:
+    if data.root is None:
+        raise DatasetError(
+            f"dataset '{data.dataset}' needs a folder: set data.root (e.g. --set data.root=DIR)"
+        )
+    return data.root
+
+
+def _difficulty(text: str) -> str | float:
+    if text in available_difficulties():
+        return text
+    try:
+        level = float(text)
+    except ValueError:
+        level = -1.0
+    if not 0.0 <= level <= 1.0:
+        raise ConfigError(
+            f"config key 'data.difficulty' must be a level in [0, 1] or one of "
+            f"{', '.join(available_difficulties())}, got {text!r}"
+        )
+    return level
+
+
+_DATASETS: dict[str, DatasetFactory] = {
+    "flying-shapes": lambda data, split, transform, seed, validation: FlyingShapes(
+        split=split,
+        length=data.val_length if validation else data.length,
+        size=data.size,
+        max_disparity=data.max_disparity,
+        difficulty=_difficulty(data.difficulty),
+        seed=seed,
+        transform=transform,
+    ),
+    "flyingthings3d": lambda data, split, transform, seed, validation: FlyingThings3D(
+        _root(data), split=split, render_pass=data.render_pass, transform=transform, seed=seed
+    ),
+    "kitti2015": lambda data, split, transform, seed, validation: KITTI2015(
+        _root(data), split=split, transform=transform, seed=seed
+    ),
+}
+
+
+def available_datasets() -> list[str]:
+    return sorted(_DATASETS)
+
+
+class _EpochSubset(Subset):
+    """A :class:`~torch.utils.data.Subset` that forwards ``set_epoch`` to its dataset."""
+
+    def set_epoch(self, epoch: int) -> None:
+        self.dataset.set_epoch(epoch)
+
+
+def _transform(steps: list[T.Transform]) -> T.Transform | None:
+    return T.Compose(steps) if steps else None
+
+
+def build_dataset(cfg: TrainConfig, role: str) -> Dataset[StereoSample]:
+    """The training (``role="train"``) or validation (``role="val"``) dataset.
+
+    Every returned dataset has ``set_epoch(epoch)`` (select the augmentation of that epoch).
+
+    Training samples get the random crop and photometric augmentation of the config, drawn from
+    a generator of ``(train.seed, index, epoch)``; validation samples are resized to
+    ``data.val_resize`` when set. With ``data.holdout > 0`` both come from ``data.train_split``:
+    the last ``holdout`` samples validate, the others train. ``data.val_limit`` keeps the first
+    samples of the validation set.
+
+    Raises:
+        ConfigError: unknown dataset name or role.
+        DatasetError: a dataset that needs ``data.root`` without one.
+        FileNotFoundError: a root without the dataset's layout (the message shows it).
+    """
+    data = cfg.data
+    factory = _lookup(_DATASETS, data.dataset, "data.dataset")
+    if role == "train":
+        steps: list[T.Transform] = []
+        if data.crop is not None:
+            steps.append(T.RandomCrop(data.crop))
+        if data.photometric:
+            steps.append(T.PhotometricAugment())
+        dataset = factory(data, data.train_split, _transform(steps), cfg.train.seed, False)
+        if data.holdout:
+            _check_holdout(dataset, data)
+            return _EpochSubset(dataset, range(len(dataset) - data.holdout))
+        return dataset
+    if role == "val":
+        transform = _transform([T.Resize(data.val_resize)] if data.val_resize else [])
+        if data.holdout:
+            dataset = factory(data, data.train_split, transform, cfg.train.seed, False)
+            _check_holdout(dataset, data)
+            indices = range(len(dataset) - data.holdout, len(dataset))
+        else:
+            dataset = factory(data, data.val_split, transform, cfg.train.seed, True)
+            indices = range(len(dataset))
+        if data.val_limit is not None:
+            indices = indices[: data.val_limit]
+        return _EpochSubset(dataset, indices)
+    raise ConfigError(f"unknown dataset role '{role}'; available: train, val")
+
+
+def _check_holdout(dataset: Dataset, data: DataConfig) -> None:
+    if data.holdout >= len(dataset):
+        raise ConfigError(
+            f"config key 'data.holdout' ({data.holdout}) must be smaller than the "
+            f"{len(dataset)} samples of split '{data.train_split}'"
+        )

@@ -1,0 +1,226 @@
+"""Training checkpoints: atomic writes, validated reads, and loading a trained model.
+
+A checkpoint is one ``torch.save`` file of plain containers and tensors (readable with
+``weights_only=True``, so loading never runs pickled code)::
+
+    {"format": "focused-stereo-checkpoint", "version": 1, "step": int,
+     "config": {...},                     # the resolved TrainConfig as plain types
+     "model": state_dict, "optimizer": state_dict, "scheduler": state_dict,
+     "scaler": state_dict | None,         # fp16 GradScaler
+     "rng": {"python", "numpy", "torch", "cuda"},   # global generator states
+     "data": {"seed", "epoch", "batch"}}  # position in the data stream (a function of the step)
+
+Files are written to a temporary file in the same folder and renamed over the target, so a crash
+while saving leaves the previous checkpoint intact.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import tempfile
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from focused_stereo.config import ConfigError, TrainConfig, config_from_dict, config_to_dict
+from focused_stereo.errors import CheckpointError
+
+__all__ = [
+    "FORMAT",
+    "VERSION",
+    "CheckpointError",
+    "atomic_save",
+    "capture_rng",
+    "config_differences",
+    "load_model",
+    "load_state_into",
+    "read_checkpoint",
+    "restore_rng",
+]
+
+FORMAT = "focused-stereo-checkpoint"
+VERSION = 1
+_REQUIRED = ("step", "config", "model", "optimizer", "scheduler", "rng", "data")
+
+
+def atomic_save(obj: dict[str, Any], path: Path) -> None:
+    """``torch.save`` to a temporary file next to ``path``, fsync, then rename over ``path``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(handle, "wb") as file:
+            torch.save(obj, file)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+
+
+def capture_rng() -> dict[str, Any]:
+    """The states of the global Python, NumPy, torch CPU and CUDA generators."""
+    # The legacy global generator is saved on purpose: user code (a custom transform) may use it.
+    numpy_state = np.random.get_state(legacy=False)  # noqa: NPY002
+    return {
+        "python": random.getstate(),
+        "numpy": {
+            "key": torch.from_numpy(numpy_state["state"]["key"].astype(np.int64)),
+            "pos": int(numpy_state["state"]["pos"]),
+            "has_gauss": int(numpy_state["has_gauss"]),
+            "gauss": float(numpy_state["gauss"]),
+        },
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+    }
+
+
+def restore_rng(state: dict[str, Any]) -> None:
+    """Inverse of :func:`capture_rng` (CUDA states only when this machine has as many GPUs)."""
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    numpy_state = state["numpy"]
+    np.random.set_state(  # noqa: NPY002
+        {
+            "bit_generator": "MT19937",
+            "state": {
+                "key": numpy_state["key"].numpy().astype(np.uint32),
+                "pos": numpy_state["pos"],
+            },
+            "has_gauss": numpy_state["has_gauss"],
+            "gauss": numpy_state["gauss"],
+        }
+    )
+    torch.set_rng_state(state["torch"])
+    if (
+        state["cuda"]
+        and torch.cuda.is_available()
+        and torch.cuda.device_count() == len(state["cuda"])
+    ):
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def read_checkpoint(path: str | os.PathLike, map_location: Any = "cpu") -> dict[str, Any]:
+    """Read and check a checkpoint; its ``"config"`` entry becomes a :class:`TrainConfig`.
+
+    Raises:
+        CheckpointError: the file is missing, unreadable, not a checkpoint of this format, or
+            holds an invalid configuration. The message is one line naming the file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint not found")
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as error:  # torch raises many types for damaged files; all mean "unreadable"
+        reason = str(error).splitlines()[0] if str(error) else type(error).__name__
+        raise CheckpointError(f"{path}: not a readable checkpoint ({reason[:200]})") from None
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a focused-stereo checkpoint")
+    if state.get("version") != VERSION:
+        raise CheckpointError(
+            f"{path}: checkpoint format version {state.get('version')!r}, this code reads {VERSION}"
+        )
+    absent = [key for key in _REQUIRED if key not in state]
+    if absent:
+        raise CheckpointError(f"{path}: checkpoint lacks {', '.join(absent)}")
+    try:
+        state["config"] = config_from_dict(state["config"])
+    except ConfigError as error:
+        raise CheckpointError(f"{path}: checkpoint holds an invalid config ({error})") from None
+    return state
+
+
+def config_differences(
+    saved: TrainConfig, current: TrainConfig, sections: Iterable[str]
+) -> list[str]:
+    """``"section.key: saved -> current"`` for every differing key in the given sections."""
+    saved_dict, current_dict = config_to_dict(saved), config_to_dict(current)
+    return [
+        f"{section}.{key}: {saved_dict[section][key]!r} -> {current_dict[section][key]!r}"
+        for section in sections
+        for key in saved_dict[section]
+        if saved_dict[section][key] != current_dict[section][key]
+    ]
+
+
+def load_state_into(
+    model: nn.Module,
+    state_dict: dict[str, Any],
+    path: Path,
+    *,
+    allow_missing_confidence: bool = False,
+) -> list[str]:
+    """Load weights, raising CheckpointError when they were made for another architecture.
+
+    With ``allow_missing_confidence`` a checkpoint without confidence heads (a baseline) may
+    initialise a model with them; the heads keep their initialisation. Returns the keys left out.
+    """
+    model_keys = model.state_dict()
+    missing = [k for k in model_keys if k not in state_dict]
+    unexpected = [k for k in state_dict if k not in model_keys]
+    tolerated = [
+        k for k in missing if allow_missing_confidence and k.startswith("confidence_heads.")
+    ]
+    untolerated = [k for k in missing if k not in tolerated]
+    mismatched = [
+        k
+        for k in state_dict
+        if k in model_keys and tuple(state_dict[k].shape) != tuple(model_keys[k].shape)
+    ]
+    if untolerated or unexpected or mismatched:
+        details = (
+            [f"missing {k}" for k in untolerated[:2]]
+            + [f"unexpected {k}" for k in unexpected[:2]]
+            + [
+                f"shape of {k} {tuple(state_dict[k].shape)} vs {tuple(model_keys[k].shape)}"
+                for k in mismatched[:2]
+            ]
+        )
+        raise CheckpointError(
+            f"{path}: weights were made for another model configuration ({'; '.join(details)})"
+        )
+    model.load_state_dict(state_dict, strict=not tolerated)
+    return tolerated
+
+
+def load_model(
+    path: str | os.PathLike, map_location: Any = "cpu", *, expected: TrainConfig | None = None
+) -> tuple[nn.Module, TrainConfig]:
+    """Rebuild the trained model of a checkpoint, in eval mode, with its configuration.
+
+    Args:
+        path: a checkpoint written by :func:`focused_stereo.train.train`.
+        map_location: where the weights go (as in :func:`torch.load`).
+        expected: when given, the architecture it configures (the ``model`` section and whether
+            the loss needs confidence heads) must be the checkpoint's.
+
+    Raises:
+        CheckpointError: missing or corrupt file, weights that do not fit the configuration
+            stored with them, or a configuration other than ``expected``.
+    """
+    # build imports the model and the datasets; only loading a model needs them.
+    from focused_stereo.build import build_model, uses_confidence
+
+    path = Path(path)
+    state = read_checkpoint(path, map_location=map_location)
+    cfg: TrainConfig = state["config"]
+    if expected is not None:
+        differences = config_differences(cfg, expected, ("model",))
+        if uses_confidence(cfg) != uses_confidence(expected):
+            differences.append(f"loss.name: {cfg.loss.name!r} -> {expected.loss.name!r}")
+        if differences:
+            raise CheckpointError(
+                f"{path}: checkpoint made for another model configuration "
+                f"({'; '.join(differences)})"
+            )
+    model = build_model(cfg)
+    load_state_into(model, state["model"], path)
+    if isinstance(map_location, (str, torch.device)):
+        model.to(map_location)
+    return model.eval(), cfg

@@ -1,0 +1,572 @@
+"""Training loop: deterministic data stream, exact resume, AMP, DDP, validation and checkpoints.
+
+``train(cfg, run_dir)`` writes into ``run_dir``::
+
+    config.yaml              the resolved configuration
+    log.jsonl                one JSON record a line: {"kind": "train"|"val"|"resume", "step", ...}
+    checkpoints/last.pt      the newest checkpoint (see focused_stereo.checkpoint)
+    checkpoints/step_XXXXXXX.pt   the newest ``train.keep_checkpoints`` snapshots
+    tensorboard/             the same scalars, when TensorBoard is installed
+
+Determinism: batch ``b`` of epoch ``e`` holds the samples at positions ``b*B*W ... (b+1)*B*W - 1``
+of the permutation of epoch ``e`` (``DistributedSampler`` with ``seed=train.seed``; rank ``r``
+takes every ``W``-th of them), and each sample is augmented with a generator of
+``(seed, index, e)``. Step ``t`` is therefore batch ``t mod E`` of epoch ``t // E``
+(``E`` = batches per epoch) whatever the process history, so a resumed run trains on exactly the
+batches an uninterrupted one would; on CPU its weights are bit-identical.
+
+Distributed (``torchrun --nproc_per_node=W``): the global batch is ``train.batch_size * W``. Each
+process computes every scale's loss as a *sum* over its pixels, divided by the number of valid
+pixels of that scale summed over *all* processes and multiplied by ``W``; DDP's gradient average
+then equals the gradient of the per-scale mean over the global batch, which is what one process
+with batch ``train.batch_size * W`` computes (up to floating-point summation order), even when
+the processes hold different numbers of valid pixels (sparse ground truth). Rank 0 writes logs and
+checkpoints; validation is split across the processes and merged.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+import warnings
+from collections.abc import Sequence
+from contextlib import nullcontext
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
+from tqdm.auto import tqdm
+
+from focused_loss.metrics import ConfidenceEvaluator
+from focused_loss.multiscale import downsample_target
+from focused_stereo.build import build_dataset, build_loss, build_model, uses_confidence
+from focused_stereo.checkpoint import (
+    FORMAT,
+    VERSION,
+    atomic_save,
+    capture_rng,
+    config_differences,
+    load_state_into,
+    read_checkpoint,
+    restore_rng,
+)
+from focused_stereo.config import TrainConfig, config_to_dict, save_config
+from focused_stereo.distributed import (
+    DistContext,
+    all_gather_objects,
+    all_reduce_sum,
+    barrier,
+    init_distributed,
+    shutdown_distributed,
+)
+from focused_stereo.errors import CheckpointError, ConfigError, TrainingError, UserError
+from focused_stereo.metrics import DisparityEvaluator
+
+__all__ = ["TrainResult", "train", "weights_at"]
+
+# Sections that fix what a step computes: resuming with other values would not continue the run.
+_RESUME_SECTIONS = ("data", "model", "loss", "optim")
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What :func:`train` returns.
+
+    Attributes:
+        checkpoint: the final checkpoint (``run_dir/checkpoints/last.pt``).
+        metrics: the last validation's metrics (``epe``, ``bad1``, ``bad3``, ``bad5``, and for
+            confidence models ``auc_avr``, ``auc_opt``, ``ratio``); empty without validation.
+        step: the number of optimiser steps done.
+        run_dir: the run folder.
+    """
+
+    checkpoint: Path
+    metrics: dict[str, float] = field(default_factory=dict)
+    step: int = 0
+    run_dir: Path = Path(".")
+
+
+def weights_at(schedule: Sequence[tuple[int, Sequence[float]]], step: int) -> list[float]:
+    """The multi-scale weights in force at ``step`` (those of the last entry starting <= step)."""
+    current = schedule[0][1]
+    for start, weights in schedule:
+        if start > step:
+            break
+        current = weights
+    return list(current)
+
+
+class _Log:
+    """Rank 0's JSONL log (and TensorBoard writer when the package is installed)."""
+
+    def __init__(self, run_dir: Path, enabled: bool) -> None:
+        self.path = run_dir / "log.jsonl"
+        self.enabled = enabled
+        self.tensorboard = None
+        if enabled:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError:  # TensorBoard is optional
+                SummaryWriter = None
+            if SummaryWriter is not None:
+                self.tensorboard = SummaryWriter(str(run_dir / "tensorboard"))
+
+    def truncate_after(self, step: int) -> None:
+        """Drop records of steps after ``step`` (work a resumed run redoes)."""
+        if not self.enabled or not self.path.exists():
+            return
+        kept = [
+            line
+            for line in self.path.read_text().splitlines()
+            if line.strip() and json.loads(line).get("step", 0) <= step
+        ]
+        temporary = self.path.with_name(self.path.name + ".tmp")
+        temporary.write_text("".join(line + "\n" for line in kept))
+        os.replace(temporary, self.path)
+
+    def write(self, record: dict[str, Any]) -> None:
+        if not self.enabled:
+            return
+        with self.path.open("a") as file:
+            file.write(json.dumps(record) + "\n")
+        if self.tensorboard is not None:
+            for key, value in record.items():
+                if key not in ("kind", "step") and isinstance(value, (int, float)):
+                    self.tensorboard.add_scalar(f"{record['kind']}/{key}", value, record["step"])
+
+    def close(self) -> None:
+        if self.tensorboard is not None:
+            self.tensorboard.close()
+
+
+def _epoch_indices(
+    dataset: Dataset, epoch: int, ctx: DistContext, batch_size: int, batches: int, seed: int
+) -> list[int]:
+    """This rank's sample indices for the first ``batches`` batches of ``epoch``."""
+    sampler = DistributedSampler(
+        dataset,
+        num_replicas=ctx.world_size,
+        rank=ctx.rank,
+        shuffle=True,
+        seed=seed,
+        drop_last=True,
+    )
+    sampler.set_epoch(epoch)
+    return list(sampler)[: batches * batch_size]
+
+
+def _loader(
+    dataset: Dataset, indices: list[int], batch_size: int, cfg: TrainConfig, ctx: DistContext
+) -> DataLoader:
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        sampler=indices,
+        num_workers=cfg.train.workers,
+        pin_memory=ctx.device.type == "cuda",
+        drop_last=False,
+    )
+
+
+def _inputs(batch: Any, ctx: DistContext, channels_last: bool) -> tuple[torch.Tensor, ...]:
+    left, right, disparity, valid, _ = batch
+    memory = torch.channels_last if channels_last else torch.contiguous_format
+    left = left.to(ctx.device, non_blocking=True).contiguous(memory_format=memory)
+    right = right.to(ctx.device, non_blocking=True).contiguous(memory_format=memory)
+    return (
+        left,
+        right,
+        disparity.to(ctx.device, non_blocking=True),
+        valid.to(ctx.device, non_blocking=True),
+    )
+
+
+def _global_counts(
+    predictions: Sequence[torch.Tensor],
+    target: torch.Tensor,
+    valid: torch.Tensor,
+    ctx: DistContext,
+) -> list[float]:
+    """Valid pixels of every scale summed over all processes (each scale's mean divides by it)."""
+    with torch.no_grad():
+        counts = torch.stack(
+            [
+                downsample_target(target, valid, tuple(p.shape[-2:]))[1].sum().to(torch.float64)
+                for p in predictions
+            ]
+        )
+    return all_reduce_sum(counts, ctx).tolist()
+
+
+class _Trainer:
+    """State of one run; :func:`train` is its public face."""
+
+    def __init__(self, cfg: TrainConfig, run_dir: Path, ctx: DistContext, progress: bool) -> None:
+        self.cfg, self.run_dir, self.ctx = cfg, run_dir, ctx
+        self.checkpoint_dir = run_dir / "checkpoints"
+        self.last = self.checkpoint_dir / "last.pt"
+        run = cfg.train
+        self.amp = run.amp and ctx.device.type == "cuda"
+        if run.amp and not self.amp:
+            warnings.warn("train.amp applies to CUDA only; training in float32", stacklevel=3)
+        self.amp_dtype = torch.bfloat16 if run.amp_dtype == "bfloat16" else torch.float16
+        # Build everything before anything is written, so bad input leaves the run folder alone.
+        torch.manual_seed(run.seed)
+        model = build_model(cfg, generator=torch.Generator().manual_seed(run.seed))
+        self.confidence = uses_confidence(cfg)
+        self.loss_fn = build_loss(cfg, reduction="sum")
+        self.train_set = build_dataset(cfg, "train")
+        self.val_set = build_dataset(cfg, "val")
+        self.global_batch = run.batch_size * ctx.world_size
+        self.batches_per_epoch = len(self.train_set) // self.global_batch
+        if self.batches_per_epoch == 0:
+            raise ConfigError(
+                f"the training set has {len(self.train_set)} samples, fewer than one global batch "
+                f"(train.batch_size {run.batch_size} x {ctx.world_size} processes)"
+            )
+        memory = torch.channels_last if run.channels_last else torch.contiguous_format
+        self.model = model.to(ctx.device, memory_format=memory)
+        self.optimizer = torch.optim.Adam(
+            self.model.parameters(),
+            lr=cfg.optim.lr,
+            betas=cfg.optim.betas,
+            weight_decay=cfg.optim.weight_decay,
+        )
+        self.scheduler = torch.optim.lr_scheduler.MultiStepLR(
+            self.optimizer, milestones=cfg.optim.milestones, gamma=cfg.optim.gamma
+        )
+        self.scaler = torch.amp.GradScaler(
+            ctx.device.type, enabled=self.amp and self.amp_dtype == torch.float16
+        )
+        self.step = 0
+        self.metrics: dict[str, float] = {}
+        self.log = _Log(run_dir, ctx.is_main)
+        self.progress = progress and ctx.is_main
+
+    # -- start / resume --------------------------------------------------------------------------
+    def start(self, resume: bool) -> None:
+        cfg, ctx = self.cfg, self.ctx
+        if resume:
+            self._resume()
+        else:
+            if self.last.exists():
+                raise UserError(
+                    f"{self.run_dir} already holds a run ({self.last}); resume it or choose "
+                    "another run folder"
+                )
+            if cfg.train.init_from is not None:
+                self._init_from(Path(cfg.train.init_from))
+            if ctx.is_main:
+                self.run_dir.mkdir(parents=True, exist_ok=True)
+                save_config(cfg, self.run_dir / "config.yaml")
+                self.log.path.write_text("")
+        if ctx.distributed:
+            device_ids = [ctx.device.index] if ctx.device.type == "cuda" else None
+            self.model = DistributedDataParallel(self.model, device_ids=device_ids)
+        barrier(ctx)
+
+    def _resume(self) -> None:
+        cfg = self.cfg
+        state = read_checkpoint(self.last, map_location=self.ctx.device)
+        saved: TrainConfig = state["config"]
+        differences = config_differences(saved, cfg, _RESUME_SECTIONS)
+        for key, old, new in (
+            ("train.batch_size", saved.train.batch_size, cfg.train.batch_size),
+            ("train.seed", saved.train.seed, cfg.train.seed),
+            ("world size", state["data"]["world_size"], self.ctx.world_size),
+        ):
+            if old != new:
+                differences.append(f"{key}: {old!r} -> {new!r}")
+        if differences:
+            raise CheckpointError(
+                f"{self.last}: cannot resume with another configuration ({'; '.join(differences)})"
+            )
+        load_state_into(self.model, state["model"], self.last)
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        if state["scaler"] is not None:
+            self.scaler.load_state_dict(state["scaler"])
+        restore_rng(state["rng"])
+        self.step = int(state["step"])
+        self.metrics = dict(state.get("metrics", {}))
+        if self.ctx.is_main:
+            save_config(cfg, self.run_dir / "config.yaml")
+            self.log.truncate_after(self.step)
+            self.log.write({"kind": "resume", "step": self.step})
+
+    def _init_from(self, path: Path) -> None:
+        state = read_checkpoint(path, map_location="cpu")
+        differences = config_differences(state["config"], self.cfg, ("model",))
+        if differences:
+            raise CheckpointError(
+                f"{path}: made for another model configuration ({'; '.join(differences)})"
+            )
+        load_state_into(self.model, state["model"], path, allow_missing_confidence=True)
+
+    # -- one step --------------------------------------------------------------------------------
+    def _autocast(self) -> Any:
+        if not self.amp:
+            return nullcontext()
+        return torch.autocast(self.ctx.device.type, dtype=self.amp_dtype)
+
+    def _train_step(self, batch: Any) -> tuple[float, torch.Tensor]:
+        ctx, world = self.ctx, self.ctx.world_size
+        left, right, target, valid = _inputs(batch, ctx, self.cfg.train.channels_last)
+        with self._autocast():
+            output = self.model(left, right)
+        predictions = [p.float() for p in output.disparities]
+        logits = None if output.logits is None else [c.float() for c in output.logits]
+        counts = _global_counts(predictions, target, valid, ctx)
+        scheduled = weights_at(self.cfg.loss.weight_schedule, self.step)
+        self.loss_fn.weights = [
+            w * world / max(n, 1.0) for w, n in zip(scheduled, counts, strict=True)
+        ]
+        loss = self.loss_fn(predictions, target, logits=logits, mask=valid)
+        # The sum over processes of these per-process losses / W is the global-batch loss; every
+        # process sees the same value, so all stop together on a non-finite one.
+        global_loss = float(all_reduce_sum(loss.detach(), ctx)) / world
+        if not math.isfinite(global_loss):
+            raise TrainingError(
+                f"non-finite loss ({global_loss}) at step {self.step + 1}; training stopped, the "
+                f"last good checkpoint {self.last} is kept"
+            )
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(loss).backward()
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        self.scheduler.step()
+        with torch.no_grad():
+            error = (predictions[0] - target).abs() * valid
+            epe_terms = torch.stack([error.sum().double(), valid.sum().double()])
+        return global_loss, epe_terms
+
+    # -- checkpoints -----------------------------------------------------------------------------
+    def _module(self) -> nn.Module:
+        model = self.model
+        return model.module if isinstance(model, DistributedDataParallel) else model
+
+    def save(self) -> None:
+        """Write ``last.pt`` (and a numbered snapshot) atomically; rank 0 only."""
+        finite = torch.stack([torch.isfinite(p).all() for p in self._module().parameters()])
+        if not bool(finite.all()):
+            raise TrainingError(
+                f"non-finite weights after step {self.step}; training stopped, the last good "
+                f"checkpoint {self.last} is kept"
+            )
+        if not self.ctx.is_main:
+            return
+        epoch, batch = divmod(self.step, self.batches_per_epoch)
+        state = {
+            "format": FORMAT,
+            "version": VERSION,
+            "step": self.step,
+            "config": config_to_dict(self.cfg),
+            "model": self._module().state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "scaler": self.scaler.state_dict() if self.scaler.is_enabled() else None,
+            "rng": capture_rng(),
+            "data": {
+                "seed": self.cfg.train.seed,
+                "epoch": epoch,
+                "batch": batch,
+                "world_size": self.ctx.world_size,
+            },
+            "metrics": self.metrics,
+        }
+        atomic_save(state, self.last)
+        keep = self.cfg.train.keep_checkpoints
+        if keep > 0:
+            snapshot = self.checkpoint_dir / f"step_{self.step:07d}.pt"
+            _link_or_copy(self.last, snapshot)
+            for old in sorted(self.checkpoint_dir.glob("step_*.pt"))[:-keep]:
+                old.unlink()
+
+    # -- validation ------------------------------------------------------------------------------
+    @torch.no_grad()
+    def validate(self) -> dict[str, float]:
+        """Metrics of the validation set, split across processes and merged."""
+        ctx, run = self.ctx, self.cfg.train
+        module = self._module()
+        module.eval()
+        indices = list(range(ctx.rank, len(self.val_set), ctx.world_size))
+        disparity = DisparityEvaluator()
+        confidence = ConfidenceEvaluator(threshold=1.0) if self.confidence else None
+        for batch in _loader(self.val_set, indices, run.val_batch_size, self.cfg, ctx):
+            left, right, target, valid = _inputs(batch, ctx, run.channels_last)
+            with self._autocast():
+                prediction = module(left, right)
+            estimate = prediction.disparity.float()
+            disparity.update(estimate, target, valid)
+            if confidence is not None:
+                confidence.update(
+                    prediction.confidence.float(), (estimate - target).abs(), mask=valid
+                )
+        module.train()
+        merged = _merge(all_gather_objects(disparity.state_dict(), ctx), DisparityEvaluator)
+        pooled = merged.compute()["pooled"]
+        metrics = {
+            "epe": pooled["epe"],
+            "bad1": pooled["bad1"],
+            "bad3": pooled["bad3"],
+            "bad5": pooled["bad5"],
+        }
+        if confidence is not None:
+            summary = _merge(
+                all_gather_objects(confidence.state_dict(), ctx),
+                lambda: ConfidenceEvaluator(threshold=1.0),
+            ).compute()
+            metrics.update(
+                auc_avr=summary["auc_avr"], auc_opt=summary["auc_opt"], ratio=summary["ratio"]
+            )
+        return metrics
+
+    # -- the loop --------------------------------------------------------------------------------
+    def run(self) -> None:
+        cfg, ctx, run = self.cfg, self.ctx, self.cfg.train
+        bar = tqdm(
+            total=run.iterations,
+            initial=self.step,
+            disable=not self.progress,
+            desc="train",
+            dynamic_ncols=True,
+        )
+        window_loss, window_steps = 0.0, 0
+        window_epe = torch.zeros(2, dtype=torch.float64, device=ctx.device)
+        started, started_step = time.perf_counter(), self.step
+        saved_at = validated_at = self.step
+        try:
+            while self.step < run.iterations:
+                epoch, skip = divmod(self.step, self.batches_per_epoch)
+                self.train_set.set_epoch(epoch)
+                indices = _epoch_indices(
+                    self.train_set, epoch, ctx, run.batch_size, self.batches_per_epoch, run.seed
+                )
+                batches = _loader(
+                    self.train_set, indices[skip * run.batch_size :], run.batch_size, cfg, ctx
+                )
+                for batch in batches:
+                    loss, epe_terms = self._train_step(batch)
+                    self.step += 1
+                    window_loss, window_steps = window_loss + loss, window_steps + 1
+                    window_epe += epe_terms
+                    bar.update(1)
+                    if run.log_every and self.step % run.log_every == 0:
+                        total, count = all_reduce_sum(window_epe, ctx).tolist()
+                        record = {
+                            "kind": "train",
+                            "step": self.step,
+                            "epoch": epoch,
+                            "loss": window_loss / window_steps,
+                            "epe": total / count if count else None,
+                            "lr": self.optimizer.param_groups[0]["lr"],
+                            "steps_per_s": (self.step - started_step)
+                            / (time.perf_counter() - started),
+                        }
+                        self.log.write(record)
+                        bar.set_postfix(
+                            loss=f"{record['loss']:.3f}",
+                            lr=f"{record['lr']:.2e}",
+                            epe=f"{record['epe']:.3f}" if count else "n/a",
+                        )
+                        window_loss, window_steps = 0.0, 0
+                        window_epe.zero_()
+                    if run.val_every and self.step % run.val_every == 0:
+                        self._validate_and_log()
+                        validated_at = self.step
+                    if run.ckpt_every and self.step % run.ckpt_every == 0:
+                        self.save()
+                        saved_at = self.step
+                    if self.step >= run.iterations:
+                        break
+            if validated_at != self.step or not self.metrics:
+                self._validate_and_log()
+            if saved_at != self.step or not self.last.exists():
+                self.save()
+        finally:
+            bar.close()
+        barrier(ctx)
+
+    def _validate_and_log(self) -> None:
+        if len(self.val_set) == 0:
+            return
+        self.metrics = self.validate()
+        self.log.write({"kind": "val", "step": self.step, **self.metrics})
+        if self.progress:
+            tqdm.write(
+                f"step {self.step}: "
+                + ", ".join(f"{k} {v:.4f}" for k, v in self.metrics.items() if v is not None)
+            )
+
+
+def _merge(states: list[dict], factory: Any) -> Any:
+    merged = factory()
+    for state in states:
+        part = factory()
+        part.load_state_dict(state)
+        merged.merge(part)
+    return merged
+
+
+def _link_or_copy(source: Path, target: Path) -> None:
+    """Make ``target`` a copy of ``source``, atomically (a hard link when the filesystem allows)."""
+    temporary = target.with_name(f".{target.name}.tmp")
+    temporary.unlink(missing_ok=True)
+    try:
+        os.link(source, temporary)
+    except OSError:
+        temporary.write_bytes(source.read_bytes())
+    os.replace(temporary, target)
+
+
+def train(
+    cfg: TrainConfig,
+    run_dir: str | os.PathLike,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+) -> TrainResult:
+    """Train a stereo model as configured; see the module docstring for the files and guarantees.
+
+    Args:
+        cfg: the configuration (e.g. from :func:`focused_stereo.config.load_config`).
+        run_dir: the run folder (created if needed).
+        resume: continue from ``run_dir/checkpoints/last.pt`` (the ``data``, ``model``, ``loss``
+            and ``optim`` sections, the batch size, the seed and the number of processes must be
+            those of the checkpoint; ``train.iterations`` may grow).
+        progress: show a progress bar (rank 0).
+
+    Returns:
+        :class:`TrainResult` with the final checkpoint and the last validation metrics.
+
+    Raises:
+        ConfigError: unknown names or impossible values in ``cfg``.
+        CheckpointError: nothing to resume, a damaged checkpoint, or another configuration.
+        TrainingError: a non-finite loss (naming the step; the last checkpoint stays intact).
+        UserError: ``run_dir`` already holds a run and ``resume`` is False.
+
+    Under ``torchrun`` every process calls ``train`` with the same arguments.
+    """
+    run_dir = Path(run_dir)
+    ctx = init_distributed(cfg.train.device)
+    trainer = None
+    try:
+        trainer = _Trainer(cfg, run_dir, ctx, progress)
+        trainer.start(resume)
+        trainer.run()
+        return TrainResult(
+            checkpoint=trainer.last,
+            metrics=dict(trainer.metrics),
+            step=trainer.step,
+            run_dir=run_dir,
+        )
+    finally:
+        if trainer is not None:
+            trainer.log.close()
+        shutdown_distributed(ctx)

@@ -1,0 +1,140 @@
+"""Typed configuration: presets, YAML files, dotted overrides, strict keys and type coercion."""
+
+import pytest
+import yaml
+from focused_stereo.config import (
+    ConfigError,
+    TrainConfig,
+    available_presets,
+    config_from_dict,
+    config_to_dict,
+    load_config,
+    save_config,
+)
+from focused_stereo.errors import UserError
+
+
+def test_shipped_presets_load():
+    assert available_presets() == ["cpu-small", "kitti2015-finetune", "paper-flyingthings3d"]
+    for name in available_presets():
+        assert isinstance(load_config(name), TrainConfig)
+
+
+def test_paper_preset_is_the_papers_setup():
+    cfg = load_config("paper-flyingthings3d")
+    assert cfg.data.dataset == "flyingthings3d"
+    assert cfg.data.crop == (384, 768)  # 768x384 in the paper's width x height
+    assert cfg.data.val_resize == (576, 960)
+    assert (cfg.optim.lr, cfg.optim.betas, cfg.optim.gamma) == (5e-5, (0.9, 0.999), 0.5)
+    assert cfg.optim.milestones == [50_000, 100_000, 150_000]
+    assert (cfg.train.batch_size, cfg.train.iterations) == (8, 170_000)
+    assert (cfg.loss.name, cfg.loss.prior, cfg.loss.k, cfg.loss.a) == ("focused-l1", "power", 4, 5)
+    assert (cfg.model.width, cfg.model.max_displacement) == (1.0, 40)
+
+
+def test_kitti_preset_is_the_papers_finetuning():
+    cfg = load_config("kitti2015-finetune")
+    assert cfg.data.crop == (320, 1216) and cfg.data.val_resize == (375, 1280)
+    assert cfg.train.batch_size == 6 and cfg.train.iterations == 60_000
+    lr_after = cfg.optim.lr * cfg.optim.gamma
+    assert cfg.optim.milestones == [50_000] and lr_after == pytest.approx(1e-5)
+
+
+def test_overrides_are_coerced_to_the_field_types():
+    cfg = load_config(
+        "cpu-small",
+        overrides=[
+            "loss.gamma=0",  # int -> float
+            "train.iterations=5e3",  # YAML string "5e3" -> int
+            "optim.lr=2e-4",  # YAML string "2e-4" -> float
+            "data.crop=[32, 64]",  # list -> tuple[int, int]
+            "train.amp=yes",
+            "data.root=/some/where",
+            "train.init_from=null",
+            "loss.weight_schedule=[[0, [1, 0, 0, 0, 0, 0, 0]]]",
+        ],
+    )
+    assert cfg.loss.gamma == 0.0 and isinstance(cfg.loss.gamma, float)
+    assert cfg.train.iterations == 5000 and isinstance(cfg.train.iterations, int)
+    assert cfg.optim.lr == 2e-4
+    assert cfg.data.crop == (32, 64)
+    assert cfg.train.amp is True
+    assert cfg.data.root == "/some/where"
+    assert cfg.train.init_from is None
+    assert cfg.loss.weight_schedule == [(0, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])]
+
+
+@pytest.mark.parametrize(
+    ("override", "fragment"),
+    [
+        ("loss.gama=1", "unknown config key 'loss.gama'; valid keys in loss: name, prior, gamma"),
+        ("los.gamma=1", "unknown config key 'los.gamma'; valid keys in the config: data, model"),
+        ("train.iterations=many", "config key 'train.iterations': expected int"),
+        ("train.iterations=2.5", "config key 'train.iterations': expected int"),
+        ("data.crop=[1, 2, 3]", "config key 'data.crop': expected 2 values"),
+        ("train.amp=maybe", "config key 'train.amp': expected bool"),
+        ("loss.a=3", "config key 'loss.a' must be finite and > loss.k=4.0"),
+        ("train.device=tpu", "config key 'train.device' must be"),
+        ("loss", "not of the form section.key=value"),
+        ("loss=1", "config key 'loss' is a section"),
+        ("loss.gamma.x=1", "is a value, not a section"),
+    ],
+)
+def test_bad_overrides_name_the_key(override, fragment):
+    with pytest.raises(ConfigError, match=None) as info:
+        load_config("cpu-small", overrides=[override])
+    assert fragment in str(info.value)
+    assert "\n" not in str(info.value)
+    assert isinstance(info.value, UserError)
+
+
+def test_unknown_preset_lists_the_available_ones():
+    with pytest.raises(ConfigError) as info:
+        load_config("cpu-smal")
+    message = str(info.value)
+    assert "unknown preset 'cpu-smal'" in message
+    assert all(name in message for name in available_presets())
+
+
+def test_yaml_file_with_unknown_key_names_file_and_key(tmp_path):
+    path = tmp_path / "bad.yaml"
+    path.write_text("model:\n  widht: 0.5\n")
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert str(path) in str(info.value) and "'model.widht'" in str(info.value)
+
+
+def test_missing_yaml_file(tmp_path):
+    with pytest.raises(ConfigError, match="config file not found"):
+        load_config(tmp_path / "absent.yaml")
+
+
+def test_partial_yaml_keeps_defaults(tmp_path):
+    path = tmp_path / "partial.yaml"
+    path.write_text("loss:\n  gamma: 2\n")
+    cfg = load_config(path)
+    assert cfg.loss.gamma == 2.0
+    assert cfg.optim == TrainConfig().optim
+
+
+def test_save_and_load_round_trip(tmp_path):
+    cfg = load_config("kitti2015-finetune", overrides=["data.root=/data/kitti", "loss.gamma=0.5"])
+    path = tmp_path / "config.yaml"
+    save_config(cfg, path)
+    assert load_config(path) == cfg
+    assert config_from_dict(yaml.safe_load(path.read_text())) == cfg
+    assert config_from_dict(config_to_dict(cfg)) == cfg
+
+
+def test_weight_schedule_is_validated():
+    with pytest.raises(ConfigError, match="starting at step 0"):
+        load_config("cpu-small", overrides=["loss.weight_schedule=[[5, [1, 0, 0, 0, 0, 0, 0]]]"])
+    with pytest.raises(ConfigError, match="increasing step order"):
+        load_config(
+            "cpu-small",
+            overrides=[
+                "loss.weight_schedule=[[0, [1, 0, 0, 0, 0, 0, 0]], [0, [1, 0, 0, 0, 0, 0, 0]]]"
+            ],
+        )
+    with pytest.raises(ConfigError, match="not all 0"):
+        load_config("cpu-small", overrides=["loss.weight_schedule=[[0, [0, 0, 0, 0, 0, 0, 0]]]"])
