@@ -1,0 +1,73 @@
+"""Slow, obviously-correct reference implementations the fused losses are checked against."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from focused_loss.priors import Prior
+from focused_loss.variance import VarianceMap
+
+
+class ConstantVariance(VarianceMap):
+    """b(c) = value: a user-defined map (exercises the generic defaults) that turns the focused
+    losses into plain L1 / half-MSE."""
+
+    def __init__(self, value: float = 1.0) -> None:
+        self.value = value
+
+    @property
+    def b_min(self) -> float:
+        return self.value
+
+    @property
+    def b_max(self) -> float:
+        return self.value
+
+    def __call__(self, confidence):
+        return torch.full_like(confidence, self.value) + 0.0 * confidence
+
+
+class SquarePrior(Prior):
+    """p(c) = 3 c^2, written only with the abstract methods (generic autograd derivative)."""
+
+    def neg_log_prob(self, confidence, *, logits=None):
+        if logits is not None:
+            return -2.0 * F.logsigmoid(logits)
+        return -2.0 * torch.log(confidence)
+
+    @property
+    def log_normalizer(self) -> float:
+        return -torch.log(torch.tensor(3.0)).item()
+
+
+def reference_loss(
+    pred, target, confidence=None, *, logits=None, mask=None, variance, prior,
+    squared=False, full=False, reduction="mean",
+):
+    """Autograd composition: the same math without fusion, chunking or sanitising tricks."""
+    if logits is not None:
+        c = torch.sigmoid(logits)
+        nlp = prior.neg_log_prob(c, logits=logits)
+    else:
+        c = confidence
+        nlp = prior.neg_log_prob(c)
+    b = variance(c)
+    valid = torch.isfinite(target)
+    if mask is not None:
+        valid = valid & (mask > 0)
+    safe_target = torch.where(valid, target, torch.zeros_like(target))
+    diff = pred - safe_target
+    data = diff.square() / (2 * b.square()) if squared else diff.abs() / b
+    loss = data + torch.log(b) + nlp
+    if full:
+        loss = loss + (0.5 * torch.log(torch.tensor(2 * torch.pi)) if squared
+                       else torch.log(torch.tensor(2.0))).to(loss.dtype) + prior.log_normalizer
+    weight = valid.to(pred.dtype) if mask is None or mask.dtype == torch.bool else (
+        torch.where(valid, mask.to(pred.dtype), torch.zeros_like(pred)))
+    loss = torch.where(weight > 0, loss, torch.zeros_like(loss)) * weight
+    if reduction == "none":
+        return loss
+    if reduction == "sum":
+        return loss.sum()
+    return loss.sum() / weight.expand_as(loss).sum().clamp_min(1e-30)

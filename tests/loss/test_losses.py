@@ -1,0 +1,402 @@
+"""Focused L1 / L2 and masked L1: values, reductions, gradients, limits and bad input."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+from loss_reference import ConstantVariance, SquarePrior, reference_loss
+from hypothesis import given
+from hypothesis import strategies as st
+from torch import nn
+
+import focused_loss.functional as FF
+from focused_loss import (
+    BetaPrior,
+    ExponentialVariance,
+    FocusedL1,
+    FocusedL2,
+    LinearVariance,
+    MaskedL1,
+    PowerPrior,
+    UniformPrior,
+    priors,
+    variance,
+)
+
+LOSSES = {"l1": (FF.focused_l1_loss, FocusedL1, False), "l2": (FF.focused_l2_loss, FocusedL2, True)}
+PRIORS = [PowerPrior(1.0), PowerPrior(2.5), UniformPrior(), BetaPrior(2.0, 3.0), SquarePrior()]
+MAPS = [LinearVariance(4.0, 5.0), LinearVariance(1.0, 3.0), ExponentialVariance(1.0, 5.0)]
+
+
+def _inputs(shape=(2, 3, 5, 4), conf_shape=None, dtype=torch.float64, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    pred = (3 * torch.randn(shape, generator=gen, dtype=dtype)).requires_grad_(True)
+    target = 3 * torch.randn(shape, generator=gen, dtype=dtype)
+    conf_shape = shape if conf_shape is None else conf_shape
+    logits = (2 * torch.randn(conf_shape, generator=gen, dtype=dtype)).requires_grad_(True)
+    mask = torch.rand(shape, generator=gen) > 0.3
+    return pred, target, logits, mask
+
+
+# --- known values --------------------------------------------------------------------------
+
+def test_known_values_l1_by_hand():
+    pred = torch.tensor([0.0, 0.0, 2.0])
+    target = torch.tensor([10.0, 0.1, 2.0])
+    conf = torch.tensor([0.0, 1.0, 0.5])
+    out = FF.focused_l1_loss(pred, target, conf, prior=PowerPrior(1.0), reduction="none")
+    # b = 5, 1, 3;  -log c at c = 0 is evaluated at the clamped eps.
+    eps = torch.finfo(torch.float32).eps
+    expected = torch.tensor([10 / 5 + math.log(5) - math.log(eps), 0.1, math.log(3) + math.log(2)])
+    torch.testing.assert_close(out, expected)
+
+
+def test_known_values_l2_full_by_hand():
+    out = FF.focused_l2_loss(
+        torch.tensor([1.0]), torch.tensor([4.0]), torch.tensor([0.5]),
+        prior=PowerPrior(2.0), full=True,
+    )
+    b = 3.0  # 5 - 4 * 0.5
+    expected = 9 / (2 * b * b) + math.log(b) - 2 * math.log(0.5) - math.log(3) + 0.5 * math.log(
+        2 * math.pi
+    )
+    torch.testing.assert_close(out, torch.tensor(expected))
+
+
+def test_logits_and_confidence_paths_agree():
+    pred, target, logits, mask = _inputs()
+    for fn, _, _ in LOSSES.values():
+        a = fn(pred, target, logits=logits, mask=mask)
+        b = fn(pred, target, torch.sigmoid(logits), mask=mask)
+        torch.testing.assert_close(a, b)
+
+
+@pytest.mark.parametrize("name", LOSSES)
+@pytest.mark.parametrize("prior", PRIORS, ids=repr)
+@pytest.mark.parametrize("vmap", MAPS, ids=repr)
+@pytest.mark.parametrize("reduction", ["mean", "sum", "none"])
+def test_matches_reference_composition(name, prior, vmap, reduction):
+    fn, _, squared = LOSSES[name]
+    pred, target, logits, mask = _inputs(seed=3)
+    target[0, 0, 0, 0] = float("nan")
+    target[1, 2, 3, 1] = float("inf")
+    for full in (False, True):
+        got = fn(pred, target, logits=logits, mask=mask, variance=vmap, prior=prior,
+                 reduction=reduction, full=full)
+        want = reference_loss(pred, target, logits=logits, mask=mask, variance=vmap, prior=prior,
+                              squared=squared, full=full, reduction=reduction)
+        torch.testing.assert_close(got, want)
+        g_got = torch.autograd.grad(got.sum(), (pred, logits))
+        g_want = torch.autograd.grad(want.sum(), (pred, logits))
+        for a, b in zip(g_got, g_want, strict=True):
+            torch.testing.assert_close(a, b)
+
+
+def test_chunked_path_matches_reference_across_chunk_boundaries():
+    # More elements than one CPU chunk, and not a multiple of it.
+    shape = (1, 1, 613, 701)
+    pred, target, logits, mask = _inputs(shape=shape, dtype=torch.float32, seed=5)
+    target.view(-1)[::997] = float("nan")
+    vmap, prior = LinearVariance(), PowerPrior(1.0)
+    got = FF.focused_l1_loss(pred, target, logits=logits, mask=mask)
+    want = reference_loss(pred, target, logits=logits, mask=mask, variance=vmap, prior=prior)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    for a, b in zip(torch.autograd.grad(got, (pred, logits)),
+                    torch.autograd.grad(want, (pred, logits)), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-9)
+
+
+# --- module == functional, reductions -------------------------------------------------------
+
+@pytest.mark.parametrize("name", LOSSES)
+@pytest.mark.parametrize("reduction", ["mean", "sum", "none"])
+def test_module_equals_functional(name, reduction):
+    fn, module, _ = LOSSES[name]
+    pred, target, logits, mask = _inputs()
+    kwargs = dict(variance=ExponentialVariance(1.0, 4.0), prior=BetaPrior(2.0, 2.0),
+                  reduction=reduction, full=True)
+    torch.testing.assert_close(
+        module(**kwargs)(pred, target, logits=logits, mask=mask),
+        fn(pred, target, logits=logits, mask=mask, **kwargs),
+    )
+
+
+@pytest.mark.parametrize("module", [FocusedL1, FocusedL2])
+def test_reduction_shapes_and_semantics(module):
+    pred, target, logits, mask = _inputs()
+    none = module(reduction="none")(pred, target, logits=logits, mask=mask)
+    assert none.shape == pred.shape
+    assert torch.all(none[~mask] == 0)
+    assert torch.all(none[mask] != 0)
+    total = module(reduction="sum")(pred, target, logits=logits, mask=mask)
+    mean = module(reduction="mean")(pred, target, logits=logits, mask=mask)
+    assert total.shape == mean.shape == ()
+    torch.testing.assert_close(total, none.sum())
+    torch.testing.assert_close(mean, none.sum() / mask.sum())
+
+
+def test_float_weights_weigh_mean():
+    pred, target, logits, _ = _inputs()
+    weight = torch.rand(pred.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    none = FF.focused_l1_loss(pred, target, logits=logits, reduction="none")
+    mean = FF.focused_l1_loss(pred, target, logits=logits, mask=weight)
+    torch.testing.assert_close(mean, (none * weight).sum() / weight.sum())
+
+
+def test_broadcast_confidence_for_multichannel_target():
+    pred, target, logits, mask = _inputs(shape=(2, 2, 6, 5), conf_shape=(2, 1, 6, 5))
+    mask = mask[:, :1]
+    loss = FF.focused_l1_loss(pred, target, logits=logits, mask=mask)
+    want = reference_loss(pred, target, logits=logits, mask=mask, variance=LinearVariance(),
+                          prior=PowerPrior(1.0))
+    torch.testing.assert_close(loss, want)
+    (g,) = torch.autograd.grad(loss, logits)
+    (g_want,) = torch.autograd.grad(want, logits)
+    assert g.shape == logits.shape
+    torch.testing.assert_close(g, g_want)
+
+
+# --- gradients -----------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name", LOSSES)
+@pytest.mark.parametrize("prior", PRIORS, ids=repr)
+@pytest.mark.parametrize("vmap", MAPS + [ConstantVariance(2.0)], ids=repr)
+def test_gradcheck_float64(name, prior, vmap):
+    fn, _, _ = LOSSES[name]
+    pred, target, logits, mask = _inputs(shape=(1, 2, 3, 3), conf_shape=(1, 1, 3, 3), seed=7)
+    conf = torch.sigmoid(logits.detach()).requires_grad_(True)
+    target.requires_grad_(True)
+    for reduction in ("mean", "none"):
+        assert torch.autograd.gradcheck(
+            lambda p, t, lg, r=reduction: fn(p, t, logits=lg, mask=mask, variance=vmap,
+                                              prior=prior, reduction=r, full=True),
+            (pred, target, logits),
+        )
+        assert torch.autograd.gradcheck(
+            lambda p, c, r=reduction: fn(p, target.detach(), c, mask=mask, variance=vmap,
+                                         prior=prior, reduction=r),
+            (pred, conf),
+        )
+
+
+def test_masked_l1_gradcheck():
+    pred, target, _, mask = _inputs(shape=(2, 1, 3, 3))
+    assert torch.autograd.gradcheck(
+        lambda p: FF.masked_l1_loss(p, target, mask=mask), (pred,)
+    )
+
+
+def test_double_backward_is_refused():
+    pred, target, logits, _ = _inputs()
+    loss = FF.focused_l1_loss(pred, target, logits=logits)
+    (g,) = torch.autograd.grad(loss, pred, create_graph=True)
+    with pytest.raises(RuntimeError):
+        torch.autograd.grad(g.sum(), pred)
+
+
+# --- limits --------------------------------------------------------------------------------
+
+@given(st.integers(0, 2**31 - 1))
+def test_reduces_to_l1_and_half_mse(seed):
+    pred, target, logits, _ = _inputs(shape=(3, 4), dtype=torch.float32, seed=seed)
+    kwargs = dict(logits=logits, variance=ConstantVariance(1.0), prior=UniformPrior())
+    torch.testing.assert_close(FocusedL1(variance=kwargs["variance"], prior=kwargs["prior"])(
+        pred, target, logits=logits), F.l1_loss(pred, target))
+    torch.testing.assert_close(FF.focused_l2_loss(pred, target, **kwargs),
+                               0.5 * F.mse_loss(pred, target))
+
+
+@given(
+    st.integers(0, 2**31 - 1),
+    st.sampled_from([PowerPrior(0.0), PowerPrior(1.0), PowerPrior(3.0), BetaPrior(2.0, 5.0)]),
+    st.sampled_from(MAPS),
+)
+def test_full_l1_is_laplace_nll_plus_prior(seed, prior, vmap):
+    pred, target, logits, _ = _inputs(shape=(4, 3), seed=seed)
+    c = torch.sigmoid(logits)
+    b = vmap(c)
+    got = FF.focused_l1_loss(pred, target, logits=logits, variance=vmap, prior=prior, full=True,
+                             reduction="none")
+    prior_dist = (torch.distributions.Beta(prior.alpha, prior.beta) if isinstance(prior, BetaPrior)
+                  else torch.distributions.Beta(prior.gamma + 1.0, 1.0))
+    want = -torch.distributions.Laplace(pred, b).log_prob(target) - prior_dist.log_prob(c)
+    torch.testing.assert_close(got, want)
+
+
+@given(st.integers(0, 2**31 - 1), st.sampled_from(MAPS))
+def test_full_l2_is_gaussian_nll_plus_prior(seed, vmap):
+    pred, target, logits, _ = _inputs(shape=(4, 3), seed=seed)
+    c = torch.sigmoid(logits)
+    prior = PowerPrior(2.0)
+    got = FF.focused_l2_loss(pred, target, logits=logits, variance=vmap, prior=prior, full=True,
+                             reduction="none")
+    gauss = nn.GaussianNLLLoss(full=True, eps=0.0, reduction="none")(pred, target, vmap(c) ** 2)
+    want = gauss - torch.distributions.Beta(3.0, 1.0).log_prob(c)
+    torch.testing.assert_close(got, want)
+
+
+@given(
+    st.sampled_from([0.0, 1.0]),
+    st.sampled_from(PRIORS),
+    st.sampled_from(list(LOSSES)),
+    st.floats(-1e3, 1e3),
+)
+def test_finite_at_confidence_zero_and_one(c_value, prior, name, error):
+    fn = LOSSES[name][0]
+    pred = torch.zeros(3, requires_grad=True)
+    conf = torch.full((3,), c_value, requires_grad=True)
+    loss = fn(pred, torch.full((3,), error), conf, prior=prior)
+    g_pred, g_conf = torch.autograd.grad(loss, (pred, conf))
+    assert torch.isfinite(loss) and torch.isfinite(g_pred).all() and torch.isfinite(g_conf).all()
+
+
+@pytest.mark.parametrize("name", LOSSES)
+@pytest.mark.parametrize("prior", PRIORS, ids=repr)
+def test_extreme_logits_are_finite(name, prior):
+    fn = LOSSES[name][0]
+    logits = torch.tensor([-100.0, -30.0, 0.0, 30.0, 100.0], requires_grad=True)
+    pred = torch.zeros(5, requires_grad=True)
+    loss = fn(pred, torch.full((5,), 7.0), logits=logits, prior=prior)
+    grads = torch.autograd.grad(loss, (pred, logits))
+    assert torch.isfinite(loss) and all(torch.isfinite(g).all() for g in grads)
+
+
+def test_invalid_targets_never_reach_gradients():
+    pred, target, logits, mask = _inputs()
+    bad = target.clone()
+    bad[0, 0] = float("nan")
+    bad[1, 1] = float("inf")
+    bad[1, 2] = -float("inf")
+    invalid = ~torch.isfinite(bad)
+    for fn, _, _ in LOSSES.values():
+        loss = fn(pred, bad, logits=logits, mask=mask)
+        clean = fn(pred, target, logits=logits, mask=mask & ~invalid)
+        torch.testing.assert_close(loss, clean)
+        g_pred, g_logits = torch.autograd.grad(loss, (pred, logits))
+        assert torch.isfinite(g_pred).all() and torch.isfinite(g_logits).all()
+        assert torch.all(g_pred[invalid] == 0) and torch.all(g_logits[invalid] == 0)
+
+
+def test_nan_prediction_is_not_hidden():
+    pred, target, logits, _ = _inputs()
+    pred = pred.detach().clone()
+    pred[0, 0, 0, 0] = float("nan")
+    assert torch.isnan(FF.focused_l1_loss(pred, target, logits=logits))
+
+
+@pytest.mark.parametrize("reduction", ["mean", "sum", "none"])
+def test_empty_mask_gives_zero_with_zero_gradients(reduction):
+    pred, target, logits, mask = _inputs()
+    for fn, _, _ in [*LOSSES.values(), (FF.masked_l1_loss, None, None)]:
+        kwargs = {} if fn is FF.masked_l1_loss else {"logits": logits}
+        loss = fn(pred, target, mask=torch.zeros_like(mask), reduction=reduction, **kwargs)
+        assert torch.all(loss == 0)
+        grads = torch.autograd.grad(loss.sum(), [pred, *kwargs.values()])
+        assert all(torch.all(g == 0) for g in grads)
+
+
+def test_autocast_cpu_bfloat16():
+    gen = torch.Generator().manual_seed(0)
+    conv = nn.Conv2d(3, 2, 3, padding=1)
+    image = torch.randn(2, 3, 8, 8, generator=gen)
+    target = torch.randn(2, 1, 8, 8, generator=gen)
+    with torch.autocast(device_type="cpu", dtype=torch.bfloat16):
+        out = conv(image)
+        assert out.dtype == torch.bfloat16
+        loss = FocusedL1()(out[:, :1], target, logits=out[:, 1:], mask=target > -1)
+    assert loss.dtype == torch.float32 and torch.isfinite(loss)
+    loss.backward()
+    assert torch.isfinite(conv.weight.grad).all() and conv.weight.grad.abs().sum() > 0
+
+
+# --- masked L1 -----------------------------------------------------------------------------
+
+def test_masked_l1_matches_l1_on_valid_pixels():
+    pred, target, _, mask = _inputs()
+    target = target.clone()
+    target[0, 0, 0, 0] = float("nan")
+    valid = mask & torch.isfinite(target)
+    got = MaskedL1()(pred, target, mask=mask)
+    torch.testing.assert_close(got, F.l1_loss(pred[valid], target[valid]))
+    none = MaskedL1(reduction="none")(pred, target, mask=mask)
+    assert none.shape == pred.shape and torch.all(none[~valid] == 0)
+    (g,) = torch.autograd.grad(got, pred)
+    assert torch.isfinite(g).all()
+
+
+def test_masked_l1_rejects_confidence():
+    pred, target, logits, _ = _inputs()
+    with pytest.raises(ValueError, match="no confidence"):
+        MaskedL1()(pred, target, torch.sigmoid(logits))
+    with pytest.raises(ValueError, match="no confidence"):
+        MaskedL1()(pred, target, logits=logits)
+
+
+# --- bad input -----------------------------------------------------------------------------
+
+def test_bad_inputs_raise_with_names_and_shapes():
+    pred, target, logits, mask = _inputs(shape=(2, 1, 4, 4))
+    loss = FocusedL1()
+    with pytest.raises(ValueError, match=r"target of shape \(2, 1, 4, 3\).*\(2, 1, 4, 4\)"):
+        loss(pred, target[..., :3], logits=logits)
+    with pytest.raises(ValueError, match=r"logits of shape \(2, 1, 4, 3\)"):
+        loss(pred, target, logits=logits[..., :3])
+    with pytest.raises(ValueError, match=r"confidence of shape \(2, 2, 4, 4\)"):
+        loss(pred, target, torch.rand(2, 2, 4, 4))
+    with pytest.raises(ValueError, match=r"mask of shape \(3, 1, 4, 4\)"):
+        loss(pred, target, logits=logits, mask=torch.ones(3, 1, 4, 4, dtype=torch.bool))
+    with pytest.raises(ValueError, match="both"):
+        loss(pred, target, torch.sigmoid(logits), logits=logits)
+    with pytest.raises(ValueError, match="neither"):
+        loss(pred, target)
+    with pytest.raises(ValueError, match="mask must be bool"):
+        loss(pred, target, logits=logits, mask=torch.ones(2, 1, 4, 4, dtype=torch.int64))
+    with pytest.raises(ValueError, match="reduction"):
+        FocusedL1(reduction="avg")
+    with pytest.raises(ValueError, match="reduction"):
+        FF.focused_l2_loss(pred, target, logits=logits, reduction="avg")
+
+
+def test_value_checks_only_with_validate_args():
+    pred, target, logits, mask = _inputs(shape=(2, 1, 4, 4))
+    conf = torch.sigmoid(logits.detach()) + 1.0
+    FocusedL1()(pred, target, conf)  # unchecked by default: no device sync
+    with pytest.raises(ValueError, match=r"confidence of shape \(2, 1, 4, 4\) must lie in"):
+        FocusedL1(validate_args=True)(pred, target, conf)
+    bad_logits = logits.detach().clone()
+    bad_logits[0, 0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="logits of shape .* NaN"):
+        FocusedL2(validate_args=True)(pred, target, logits=bad_logits)
+    with pytest.raises(ValueError, match="negative weights"):
+        FocusedL1(validate_args=True)(pred, target, logits=logits, mask=-torch.ones(2, 1, 4, 4))
+
+
+def test_parameter_errors():
+    with pytest.raises(ValueError, match="a > k"):
+        LinearVariance(k=4.0, a=4.0)
+    with pytest.raises(ValueError, match="k > 0"):
+        LinearVariance(k=0.0, a=1.0)
+    with pytest.raises(ValueError, match="b_min < b_max"):
+        ExponentialVariance(b_min=2.0, b_max=1.0)
+    with pytest.raises(ValueError, match="gamma >= 0"):
+        PowerPrior(-1.0)
+    with pytest.raises(ValueError, match="alpha > 0"):
+        BetaPrior(0.0, 1.0)
+
+
+def test_registries_resolve_names():
+    assert priors.available() == ["beta", "power", "uniform"]
+    assert variance.available() == ["exponential", "linear"]
+    loss = FocusedL1(variance="exponential", prior="uniform")
+    assert isinstance(loss.variance, ExponentialVariance)
+    assert isinstance(loss.prior, UniformPrior)
+    default = FocusedL1()
+    assert (default.variance.k, default.variance.a, default.prior.gamma) == (4.0, 5.0, 1.0)
+    with pytest.raises(ValueError, match="unknown prior 'gauss'; available: beta, power"):
+        FocusedL1(prior="gauss")
+    with pytest.raises(TypeError, match="VarianceMap"):
+        FocusedL1(variance=3.0)
+    assert priors.resolve(SquarePrior()).__class__ is SquarePrior
