@@ -249,7 +249,7 @@ def evaluate(
                            target=sample.disparity, valid=sample.valid, rows=panel_rows,
                            title=str(sample.meta.get("name", index)))
                 panels.append(f"panels/{name}")
-        _merge_across_ranks(rows, ctx, threshold=threshold)
+        _merge_across_ranks(rows, ctx)
         metrics = _metrics(rows, dataset_name=dataset_name, resolution=resolution,
                            threshold=threshold, fraction=ensemble_fraction)
         if staging is not None:
@@ -311,10 +311,10 @@ def _make_rows(loaded: list[_Model], baseline: _Model | None, *, threshold: floa
 
     for model in loaded:
         add(model.name, model, "model" if model.has_confidence else None)
-    for model in loaded:
-        if lrc:
-            add(f"{model.name} + LRC", model, "left-right consistency")
-        if baseline is not None and model is not baseline and model.has_confidence:
+    for model in loaded if lrc else ():
+        add(f"{model.name} + LRC", model, "left-right consistency")
+    for model in loaded if baseline is not None else ():
+        if model is not baseline and model.has_confidence:
             add(f"{model.name} + ensemble", model, None)
     return rows
 
@@ -366,26 +366,21 @@ def _panel_name(sample: StereoSample, index: int) -> str:
     return f"{index:04d}_{safe}.png"
 
 
-def _merge_across_ranks(rows: dict[str, _Row], ctx: DistContext, *, threshold: float) -> None:
+def _merge_across_ranks(rows: dict[str, _Row], ctx: DistContext) -> None:
     if not ctx.distributed:
         return
-    states = {name: (row.disparity.state_dict(),
-                     None if row.confidence is None else row.confidence.state_dict())
-              for name, row in rows.items()}
-    gathered = all_gather_objects(states, ctx)
+    # Disparity rows are small Python lists (one per image): gather them; the confidence
+    # evaluators hold fixed-size summed tensors: add them up in place.
+    gathered = all_gather_objects({name: row.disparity.state_dict()
+                                   for name, row in rows.items()}, ctx)
     for name, row in rows.items():
         row.disparity.reset()
-        if row.confidence is not None:
-            row.confidence.reset()
-        for state in gathered:
-            disparity_state, confidence_state = state[name]
+        for states in gathered:
             other = DisparityEvaluator()
-            other.load_state_dict(disparity_state)
+            other.load_state_dict(states[name])
             row.disparity.merge(other)
-            if row.confidence is not None:
-                other_confidence = ConfidenceEvaluator(threshold=threshold)
-                other_confidence.load_state_dict(confidence_state)
-                row.confidence.merge(other_confidence)
+        if row.confidence is not None:
+            row.confidence.all_reduce()
 
 
 def _metrics(rows: dict[str, _Row], *, dataset_name: str, resolution: tuple[int, int] | None,
@@ -440,7 +435,7 @@ def _write_outputs(staging: Path, metrics: dict, panels: list[str], *,
     roc_image = None
     if curves:
         save_roc_plot(curves, staging / "roc.png", threshold=threshold,
-                      title=f"Confidence ROC ({metrics['dataset'] or 'test set'})")
+                      title=f"Confidence ROC: {metrics['dataset'] or 'test set'}")
         roc_image = "roc.png"
     write_metrics_json(staging / "metrics.json", metrics)
     write_report(staging / "report.md", metrics, title=title, roc_image=roc_image,

@@ -128,7 +128,7 @@ def save_roc_plot(curves: Mapping[str, RocCurve], path: Path, *, title: str = ""
         ax.plot(curve.densities, curve.error_rates, color=color, marker="o", markersize=3,
                 label=name)
         ax.plot(curve.densities, oracle_curve(curve.densities, curve.full_density_error),
-                color=color, linestyle="--", linewidth=1.0, label=f"{name} (optimal)")
+                color=color, linestyle="--", linewidth=1.0)
     ax.set_xlabel("density (share of most confident pixels kept)")
     ax.set_ylabel(f"error rate (|d - d_gt| > {threshold:g} px)")
     ax.set_xlim(0.0, 1.0)
@@ -136,6 +136,9 @@ def save_roc_plot(curves: Mapping[str, RocCurve], path: Path, *, title: str = ""
     ax.grid(True, alpha=0.3)
     ax.set_title(title or "Confidence ROC")
     if curves:
+        # One legend entry for all the dashed optimal curves keeps the legend readable.
+        ax.plot([], [], color="gray", linestyle="--", linewidth=1.0,
+                label="optimal for the same error rate")
         ax.legend(fontsize="small")
     fig.tight_layout()
     path = Path(path)

@@ -124,12 +124,13 @@ CPU_BUDGETS: dict[str, CpuBudget] = {
 def train_grid(
     preset: str,
     runs: Sequence[GridRun],
-    out_dir: Path,
+    runs_dir: Path,
     *,
     overrides: Sequence[str] = (),
     progress: bool = True,
 ) -> tuple[dict[str, Path], dict[str, float]]:
-    """Trains (or resumes) every run of the grid; returns checkpoints and wall times by name.
+    """Trains (or resumes) every run of the grid in ``runs_dir/<folder>``; returns checkpoints
+    and training wall times by run name.
 
     Raises:
         ConfigError, CheckpointError, TrainingError: from the configuration and training.
@@ -137,7 +138,7 @@ def train_grid(
     checkpoints, seconds = {}, {}
     for i, run in enumerate(runs, start=1):
         cfg = load_config(preset, overrides=[*overrides, *run.overrides])
-        run_dir = Path(out_dir) / "runs" / run.folder
+        run_dir = Path(runs_dir) / run.folder
         resume = (run_dir / "checkpoints" / "last.pt").exists()
         print(f"[{i}/{len(runs)}] {'resuming' if resume else 'training'} {run.name} "
               f"({cfg.train.iterations} steps) in {run_dir}", flush=True)
@@ -196,7 +197,7 @@ def run_reproduce(
         dataset_name, resolution = "flying-shapes", None
     else:
         raise UserError(f"unknown reproduce preset '{preset}'; available: paper, cpu")
-    checkpoints, seconds = train_grid(config, runs, out_dir, overrides=overrides,
+    checkpoints, seconds = train_grid(config, runs, out_dir / "runs", overrides=overrides,
                                       progress=progress)
     cfg = load_config(config, overrides=overrides)
     dataset = build_test_set(dataset_name, root, cfg)
