@@ -38,15 +38,24 @@ suppress_warnings = ["myst.xref_missing", "myst.header"]
 
 autodoc_member_order = "bysource"
 autodoc_typehints = "description"
-autodoc_default_options = {"members": True, "show-inheritance": True}
+autodoc_default_options = {"show-inheritance": True}
 napoleon_google_docstring = True
 napoleon_numpy_docstring = False
 napoleon_use_rtype = False
 
 math_number_all = False
 
+# The docstring examples that autodoc pulls in are run too. They are written to run in their own
+# module's namespace (as ``pytest --doctest-modules`` runs them), so the public names of the
+# documented modules are made available here.
 doctest_global_setup = """
 import torch
+from focused_loss import *
+from focused_loss.metrics import *
+from focused_stereo.models import *
+from focused_stereo.models.correlation import *
+from focused_stereo.flying_shapes import *
+from focused_stereo.ensemble import *
 torch.manual_seed(0)
 """
 

@@ -50,8 +50,9 @@ def loss_figure(path):
             colour = COLOURS[error]
             ax.plot(c.numpy(), loss.numpy(), color=colour, label=f"|y - f| = {error:g}")
             ax.plot([c_star], [loss_star], "o", color=colour)
+            offset = (-62, 16) if c_star > 0.8 else (4, 8)  # keep the label inside the axes
             ax.annotate(f"c* = {c_star:.2f}", (c_star, loss_star), textcoords="offset points",
-                        xytext=(4, 8), color=colour)
+                        xytext=offset, color=colour)
         ax.set_title(f"gamma = {gamma:g}  (k = 4, a = 5)")
         ax.set_xlabel("confidence c")
         ax.set_xlim(0.0, 1.0)
