@@ -1,0 +1,246 @@
+"""The focused-stereo command end to end on tiny FlyingShapes runs, and every bad input."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from focused_stereo.checkpoint import load_model
+from focused_stereo.cli import main
+from focused_stereo.flying_shapes import FlyingShapes
+from focused_stereo.io import read_pfm
+from focused_stereo.metrics import DisparityEvaluator
+from focused_stereo.predict import predict_pair
+from PIL import Image
+
+# A network and scenes small enough for a few steps in seconds on 2 CPU cores.
+TINY = [
+    "data.size=[32, 64]", "data.length=16", "data.val_length=3", "data.val_limit=2",
+    "data.max_disparity=8", "model.width=0.0625", "model.max_displacement=4",
+    "train.iterations=2", "train.batch_size=2", "train.val_every=0", "train.ckpt_every=0",
+    "train.log_every=1", "train.workers=0", "train.device=cpu",
+]
+
+
+def _train(run_dir, *extra, resume=False):
+    args = ["train", "--config", "cpu-small", "--run-dir", str(run_dir), "--no-progress"]
+    for override in [*TINY, *extra]:
+        args += ["--set", override]
+    return main(args + (["--resume"] if resume else []))
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    assert _train(root / "baseline", "loss.name=l1") == 0
+    assert _train(root / "focused", "loss.name=focused-l1", "loss.gamma=0") == 0
+    return root
+
+
+def _checkpoint(runs, name):
+    return runs / name / "checkpoints" / "last.pt"
+
+
+def _one_line_error(capsys, command):
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"focused-stereo {command}: error: ")
+    assert "\n" not in err
+    return err
+
+
+# -- the commands ------------------------------------------------------------------------------
+def test_resume_continues_the_run(runs, tmp_path, capsys):
+    run_dir = tmp_path / "resumed"
+    assert _train(run_dir, "loss.name=l1") == 0
+    capsys.readouterr()
+    assert _train(run_dir, "loss.name=l1", "train.iterations=3", resume=True) == 0
+    assert "trained 3 steps" in capsys.readouterr().out
+    steps = [json.loads(line)["step"] for line in (run_dir / "log.jsonl").read_text().splitlines()]
+    assert steps[-1] == 3
+
+
+def test_evaluate_writes_metrics_report_roc_and_panels(runs, tmp_path, capsys):
+    out = tmp_path / "eval"
+    code = main([
+        "evaluate", "--checkpoint", str(_checkpoint(runs, "baseline")),
+        "--checkpoint", str(_checkpoint(runs, "focused")), "--name", "base", "--name", "g0",
+        "--dataset", "flying-shapes", "--limit", "2", "--panels", "1", "--lrc",
+        "--ensemble-with", str(_checkpoint(runs, "baseline")), "--out", str(out),
+        "--no-progress", "--device", "cpu",
+    ])
+    assert code == 0
+    assert "| Method | γ | AUC_opt | AUC_avr | ratio | EPE |" in capsys.readouterr().out
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["dataset"] == "flying-shapes" and metrics["resolution"] is None
+    assert metrics["num_images"] == 2
+    assert list(metrics["models"]) == ["base", "g0", "base + LRC", "g0 + LRC", "g0 + ensemble"]
+    required = {"epe", "bad1", "bad3", "bad5", "d1_all", "auc_avr", "auc_opt", "ratio",
+                "checkpoint"}
+    for entry in metrics["models"].values():
+        assert required <= set(entry)
+    base, focused = metrics["models"]["base"], metrics["models"]["g0"]
+    assert base["auc_avr"] is None and base["ratio"] is None and base["gamma"] is None
+    assert focused["gamma"] == 0.0
+    assert focused["ratio"] == pytest.approx(focused["auc_opt"] / focused["auc_avr"])
+    assert metrics["models"]["base + LRC"]["auc_avr"] is not None
+    assert metrics["models"]["base + LRC"]["epe"] == base["epe"]
+    assert metrics["models"]["g0 + ensemble"]["auc_avr"] is None
+    assert metrics["conventions"]["disparity_reduction"] == "pooled"
+    report = (out / "report.md").read_text()
+    assert "| g0 + ensemble | 0 |" in report and "![ROC curves](roc.png)" in report
+    assert Image.open(out / "roc.png").size[0] > 100
+    assert len(list((out / "panels").glob("*.png"))) == 1
+    assert not list(out.glob(".evaluate-*"))  # the staging folder is gone
+
+    # The EPE in metrics.json is the pooled EPE of the model's own predictions.
+    model, cfg = load_model(_checkpoint(runs, "focused"))
+    data = FlyingShapes("test", length=2, size=cfg.data.size, max_disparity=cfg.data.max_disparity,
+                        difficulty=cfg.data.difficulty, seed=cfg.train.seed)
+    ev = DisparityEvaluator()
+    for left, right, disparity, valid, _ in data:
+        prediction, _ = predict_pair(model, left[None], right[None])
+        ev.update(prediction.disparity, disparity[None], valid[None])
+    assert focused["epe"] == pytest.approx(ev.compute()["pooled"]["epe"], rel=1e-6)
+
+
+def test_evaluate_at_another_resolution_scales_disparity_back(runs, tmp_path):
+    out = tmp_path / "eval"
+    code = main(["evaluate", "--checkpoint", str(_checkpoint(runs, "focused")),
+                 "--dataset", "flying-shapes", "--limit", "1", "--panels", "0",
+                 "--resolution", "64x128", "--out", str(out), "--no-progress"])
+    assert code == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["resolution"] == [64, 128]
+    assert math.isfinite(next(iter(metrics["models"].values()))["epe"])
+
+
+def test_predict_writes_pfm_and_pngs(runs, tmp_path, capsys):
+    left, right, *_ = FlyingShapes("test", length=1, size=(32, 64), max_disparity=8)[0]
+    paths = []
+    for name, image in (("left.png", left), ("right.png", right)):
+        array = (image.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
+        Image.fromarray(array).save(tmp_path / name)
+        paths.append(str(tmp_path / name))
+    out = tmp_path / "pred"
+    assert main(["predict", "--checkpoint", str(_checkpoint(runs, "focused")), *paths,
+                 "--out", str(out)]) == 0
+    disparity = read_pfm(out / "left_disparity.pfm")
+    model, _ = load_model(_checkpoint(runs, "focused"))
+    from focused_stereo.io import read_image
+
+    expected, _ = predict_pair(model, read_image(paths[0])[None], read_image(paths[1])[None])
+    torch.testing.assert_close(disparity, expected.disparity[0], rtol=0, atol=1e-5)
+    assert Image.open(out / "left_disparity.png").size == (64, 32)
+    assert Image.open(out / "left_confidence.png").mode == "L"
+    # The baseline has no confidence heads: no confidence map, and it says so.
+    capsys.readouterr()
+    assert main(["predict", "--checkpoint", str(_checkpoint(runs, "baseline")), *paths,
+                 "--out", str(tmp_path / "base")]) == 0
+    assert "no confidence" in capsys.readouterr().out
+    assert not (tmp_path / "base" / "left_confidence.png").exists()
+
+
+def test_demo_test_sized_end_to_end(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--quick", "--iterations", "1",
+                 "--test-images", "2", "--no-progress", "--device", "cpu"]) == 0
+    printed = capsys.readouterr().out
+    assert "| focused γ=1 | 1 |" in printed and "| baseline (L1) | - |" in printed
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert {"baseline (L1)", "focused γ=0", "focused γ=1"} <= set(metrics["models"])
+    assert (out / "report.md").is_file() and (out / "roc.png").is_file()
+    assert list((out / "panels").glob("*.png"))
+
+
+def test_python_dash_m_and_help(capsys):
+    for command in ("train", "evaluate", "predict", "demo", "reproduce"):
+        with pytest.raises(SystemExit) as exit_info:
+            main([command, "--help"])
+        assert exit_info.value.code == 0
+        assert "usage: focused-stereo " + command in capsys.readouterr().out
+
+
+# -- bad input: one line, exit code 2, nothing already written lost -------------------------------
+def test_missing_checkpoint(tmp_path, capsys):
+    missing = tmp_path / "nope.pt"
+    assert main(["evaluate", "--checkpoint", str(missing), "--dataset", "flying-shapes",
+                 "--out", str(tmp_path / "o")]) == 2
+    assert str(missing) in _one_line_error(capsys, "evaluate")
+
+
+def test_corrupt_checkpoint_keeps_earlier_report(tmp_path, capsys):
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"not a checkpoint at all")
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "metrics.json").write_text("earlier results")
+    assert main(["evaluate", "--checkpoint", str(corrupt), "--dataset", "flying-shapes",
+                 "--out", str(out)]) == 2
+    assert str(corrupt) in _one_line_error(capsys, "evaluate")
+    assert (out / "metrics.json").read_text() == "earlier results"
+    assert corrupt.read_bytes() == b"not a checkpoint at all"
+
+
+def test_checkpoint_of_another_model_configuration(runs, tmp_path, capsys):
+    state = torch.load(_checkpoint(runs, "focused"), weights_only=True)
+    state["config"]["model"]["width"] = 0.125  # the weights are those of width 0.0625
+    other = tmp_path / "other.pt"
+    torch.save(state, other)
+    assert main(["predict", "--checkpoint", str(other), "a.png", "b.png",
+                 "--out", str(tmp_path / "p")]) == 2
+    assert "another model configuration" in _one_line_error(capsys, "predict")
+
+
+def test_resume_with_another_model_configuration_keeps_the_run(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    assert _train(run_dir, "loss.name=l1") == 0
+    last = run_dir / "checkpoints" / "last.pt"
+    before, log_before = last.read_bytes(), (run_dir / "log.jsonl").read_text()
+    capsys.readouterr()
+    assert _train(run_dir, "loss.name=l1", "model.width=0.125", resume=True) == 2
+    assert "model.width" in _one_line_error(capsys, "train")
+    assert last.read_bytes() == before
+    assert (run_dir / "log.jsonl").read_text() == log_before
+
+
+@pytest.mark.parametrize("dataset", ["kitti2015", "flyingthings3d", "middlebury2014"])
+def test_dataset_root_with_the_wrong_layout(runs, tmp_path, capsys, dataset):
+    root = tmp_path / "empty"
+    root.mkdir()
+    assert main(["evaluate", "--checkpoint", str(_checkpoint(runs, "focused")), "--dataset",
+                 dataset, "--root", str(root), "--out", str(tmp_path / "o")]) == 2
+    assert str(root) in _one_line_error(capsys, "evaluate")
+
+
+def test_dataset_without_root_or_unknown(runs, tmp_path, capsys):
+    base = ["evaluate", "--checkpoint", str(_checkpoint(runs, "focused")), "--out",
+            str(tmp_path / "o")]
+    assert main([*base, "--dataset", "kitti2015"]) == 2
+    assert "--root" in _one_line_error(capsys, "evaluate")
+    assert main([*base, "--dataset", "imagenet"]) == 2
+    assert "imagenet" in _one_line_error(capsys, "evaluate")
+
+
+def test_unknown_config_key_and_preset(tmp_path, capsys):
+    assert main(["train", "--config", "cpu-small", "--set", "loss.gama=1", "--run-dir",
+                 str(tmp_path / "r")]) == 2
+    assert "loss.gama" in _one_line_error(capsys, "train")
+    assert main(["train", "--config", "no-such-preset", "--run-dir", str(tmp_path / "r")]) == 2
+    assert "no-such-preset" in _one_line_error(capsys, "train")
+    assert not (tmp_path / "r").exists()
+
+
+def test_bad_resolution(runs, tmp_path, capsys):
+    assert main(["evaluate", "--checkpoint", str(_checkpoint(runs, "focused")), "--dataset",
+                 "flying-shapes", "--resolution", "big", "--out", str(tmp_path / "o")]) == 2
+    assert "HEIGHTxWIDTH" in _one_line_error(capsys, "evaluate")
+
+
+def test_reproduce_paper_needs_data_and_gpu(tmp_path, capsys):
+    assert main(["reproduce", "--preset", "paper", "--out", str(tmp_path / "o")]) == 2
+    assert "--root" in _one_line_error(capsys, "reproduce")
+    assert main(["reproduce", "--preset", "paper", "--root", str(tmp_path), "--device", "cpu",
+                 "--out", str(tmp_path / "o")]) == 2
+    assert "GPU" in _one_line_error(capsys, "reproduce")
+    assert not (tmp_path / "o").exists()
