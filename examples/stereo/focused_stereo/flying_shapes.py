@@ -501,7 +501,7 @@ def _texture(
     x_min, x_max, y_max = extent
     if kind == 0:  # multi-scale filtered noise, octaves down to the finest scale
         patterns, weights = [], []
-        spacing = float(np.exp(rng.uniform(np.log(8.0), np.log(64.0))))
+        spacing = max(float(np.exp(rng.uniform(np.log(8.0), np.log(64.0)))), finest)
         while spacing >= finest and len(patterns) < 3:
             rows = int(np.ceil(y_max / spacing)) + 2
             cols = int(np.ceil((x_max - x_min) / spacing)) + 3
