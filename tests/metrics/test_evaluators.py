@@ -1,0 +1,282 @@
+"""ConfidenceEvaluator and RegressionEvaluator: accumulation, merging, binning bound, DDP."""
+
+import subprocess
+import sys
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from focused_loss.metrics import (
+    ConfidenceEvaluator,
+    RegressionEvaluator,
+    auc,
+    optimal_auc,
+    oracle_roc_curve,
+    regression_metrics,
+    roc_curve,
+)
+
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+SCALARS = ("auc_avr", "auc_opt", "auc_opt_pooled", "auc_opt_empirical", "ratio", "ratio_pooled",
+           "error_rate", "error_rate_mean", "auc_pooled")
+
+
+def images(seed, count=6, size=(24, 32), device="cpu"):
+    """Sigmoid confidences (with a saturated block), errors that follow them, sparse masks."""
+    g = torch.Generator().manual_seed(seed)
+    logits = torch.randn(count, 1, *size, generator=g) * 4
+    logits[:, :, :4] = 30.0  # sigmoid saturates to exactly 1.0
+    conf = torch.sigmoid(logits)
+    error = torch.rand(count, 1, *size, generator=g) * 2.5 * (1.3 - conf)
+    error[0, 0, 0, :5] = float("inf")  # unknown ground truth
+    mask = torch.rand(count, 1, *size, generator=g) > 0.15
+    return conf.to(device), error.to(device), mask.to(device)
+
+
+def assert_same_metrics(a, b, tol=1e-12):
+    for key in SCALARS:
+        assert a[key] == pytest.approx(b[key], abs=tol), key
+    np.testing.assert_allclose(a["roc"], b["roc"], rtol=0, atol=tol)
+    assert a["num_images"] == b["num_images"] and a["num_pixels"] == b["num_pixels"]
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("convention", ["densities", "from_zero"])
+def test_accumulated_equals_per_image_exact(device, convention):
+    conf, error, mask = images(0, device=device)
+    ev = ConfidenceEvaluator(threshold=1.0, convention=convention)
+    ev.update(conf, error, mask=mask)
+    result = ev.compute()
+    aucs, opts, empirical, eps = [], [], [], []
+    for c, e, m in zip(conf, error, mask, strict=True):
+        valid = m & torch.isfinite(e)
+        aucs.append(float(auc(roc_curve(c, e, mask=m), convention=convention)))
+        rate = float((e[valid] > 1.0).double().mean())
+        eps.append(rate)
+        opts.append(optimal_auc(rate))
+        empirical.append(float(auc(oracle_roc_curve(e, mask=m), convention=convention)))
+    pooled_valid = mask & torch.isfinite(error)
+    pooled = float((error[pooled_valid] > 1.0).double().mean())
+    assert result["auc_avr"] == pytest.approx(np.mean(aucs), abs=1e-12)
+    assert result["auc_opt"] == pytest.approx(np.mean(opts), abs=1e-12)
+    assert result["auc_opt_empirical"] == pytest.approx(np.mean(empirical), abs=1e-12)
+    assert result["ratio"] == pytest.approx(np.mean(opts) / np.mean(aucs), abs=1e-12)
+    assert result["error_rate"] == pytest.approx(pooled, abs=1e-12)
+    assert result["error_rate_mean"] == pytest.approx(np.mean(eps), abs=1e-12)
+    assert result["auc_opt_pooled"] == pytest.approx(optimal_auc(pooled), abs=1e-12)
+    assert result["num_images"] == len(conf)
+    assert result["num_pixels"] == int(pooled_valid.sum())
+    assert result["densities"] == pytest.approx([k / 20 for k in range(1, 21)])
+
+
+def test_image_by_image_batch_and_order_give_the_same_state():
+    conf, error, mask = images(1)
+    batched = ConfidenceEvaluator()
+    batched.update(conf, error, mask=mask)
+    single = ConfidenceEvaluator()
+    for i in reversed(range(len(conf))):
+        single.update(conf[i, 0], error[i, 0], mask=mask[i, 0])  # [H, W]: one image
+    assert_same_metrics(batched.compute(), single.compute())
+    a, b = batched.state_dict(), single.state_dict()
+    assert torch.equal(a["hist_count"], b["hist_count"])
+    assert torch.equal(a["hist_wrong"], b["hist_wrong"])
+
+
+def test_merge_equals_one_evaluator_over_both_halves():
+    conf, error, mask = images(2)
+    whole = ConfidenceEvaluator()
+    whole.update(conf, error, mask=mask)
+    first, second = ConfidenceEvaluator(), ConfidenceEvaluator()
+    first.update(conf[:2], error[:2], mask=mask[:2])
+    second.update(conf[2:], error[2:], mask=mask[2:])
+    assert first.merge(second) is first
+    assert_same_metrics(first.compute(), whole.compute())
+    # an empty evaluator is the identity of merge
+    assert_same_metrics(ConfidenceEvaluator().merge(whole).compute(), whole.compute())
+
+
+def test_state_dict_and_flat_state_round_trip():
+    conf, error, mask = images(3)
+    ev = ConfidenceEvaluator()
+    ev.update(conf, error, mask=mask)
+    restored = ConfidenceEvaluator()
+    restored.load_state_dict(ev.state_dict())
+    assert_same_metrics(restored.compute(), ev.compute())
+    doubled = ConfidenceEvaluator()
+    doubled.load_state_tensor(2 * ev.state_tensor())  # what a 2-rank all_reduce of equals gives
+    twice = ConfidenceEvaluator()
+    twice.update(conf, error, mask=mask)
+    twice.update(conf, error, mask=mask)
+    assert_same_metrics(doubled.compute(), twice.compute())
+    with pytest.raises(ValueError, match="flat tensor"):
+        doubled.load_state_tensor(torch.zeros(3, dtype=torch.float64))
+    ev.reset()
+    with pytest.raises(RuntimeError, match="no image"):
+        ev.compute()
+
+
+@pytest.mark.parametrize(
+    "other",
+    [ConfidenceEvaluator(threshold=3.0), ConfidenceEvaluator(num_bins=128),
+     ConfidenceEvaluator(convention="from_zero"), ConfidenceEvaluator(densities=[0.5, 1.0])],
+    ids=["threshold", "bins", "convention", "densities"],
+)
+def test_mismatched_settings_refuse_to_merge(other):
+    conf, error, mask = images(4, count=1)
+    other.update(conf, error, mask=mask)
+    with pytest.raises(ValueError, match="differs"):
+        ConfidenceEvaluator().merge(other)
+    with pytest.raises(ValueError, match="differs"):
+        ConfidenceEvaluator().load_state_dict(other.state_dict())
+
+
+def test_binned_curve_is_the_exact_curve_of_quantised_confidence_within_its_bound():
+    g = torch.Generator().manual_seed(5)
+    conf = torch.sigmoid(torch.randn(8, 96, 128, generator=g) * 3)
+    error = torch.rand(8, 96, 128, generator=g) * 2 * (1.2 - conf)
+    for num_bins in (65536, 32):
+        ev = ConfidenceEvaluator(num_bins=num_bins)
+        ev.update(conf, error)
+        result = ev.compute()
+        binned = torch.tensor(result["roc"], dtype=torch.float64)
+        quantised = ev.bin_index(conf).double()
+        torch.testing.assert_close(roc_curve(quantised, error), binned, rtol=0, atol=1e-12)
+        exact = roc_curve(conf, error)
+        bound = torch.tensor(result["roc_bound"], dtype=torch.float64)
+        assert bool(((binned - exact).abs() <= bound + 1e-12).all())
+        if num_bins == 65536:
+            assert max(result["roc_bound"]) < 1e-4
+        else:  # coarse bins really deviate, so the comparison above is not vacuous
+            assert float((binned - exact).abs().max()) > 1e-4
+
+
+def test_binning_bound_is_attained():
+    # One bin holding every pixel; the same histogram arises when the wrong pixels are the most
+    # or the least confident, and the bound is the larger of the two deviations.
+    n = 1000
+    conf = torch.linspace(0.99, 0.01, n)
+    gaps = []
+    for error in (torch.where(torch.arange(n) < 300, 2.0, 0.0),
+                  torch.where(torch.arange(n) >= 700, 2.0, 0.0)):
+        ev = ConfidenceEvaluator(num_bins=1)
+        ev.update(conf, error)
+        result = ev.compute()
+        gaps.append((torch.tensor(result["roc"], dtype=torch.float64)
+                     - roc_curve(conf, error)).abs())
+    bound = torch.tensor(result["roc_bound"], dtype=torch.float64)
+    torch.testing.assert_close(torch.maximum(*gaps), bound, rtol=0, atol=1e-12)
+    assert float(bound.max()) > 0.1
+
+
+def test_images_without_valid_pixels_are_skipped_with_a_warning():
+    conf, error, mask = images(6, count=3)
+    mask[1] = False
+    ev = ConfidenceEvaluator()
+    with pytest.warns(RuntimeWarning, match="1 image"):
+        ev.update(conf, error, mask=mask)
+    kept = ConfidenceEvaluator()
+    kept.update(conf[[0, 2]], error[[0, 2]], mask=mask[[0, 2]])
+    result = ev.compute()
+    assert_same_metrics(result, kept.compute())
+    assert result["num_skipped"] == 1
+    assert all(np.isfinite(result[k]) for k in SCALARS)
+    alone = ConfidenceEvaluator()
+    with pytest.warns(RuntimeWarning):
+        alone.update(conf[1], error[1], mask=mask[1])
+    with pytest.raises(RuntimeError, match="no image"):
+        alone.compute()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        ((torch.full((4, 4), 1.5), torch.rand(4, 4)), r"\[0, 1\]"),
+        ((torch.rand(4, 4), torch.rand(4, 5)), "same shape"),
+        ((torch.rand(0, 4), torch.rand(0, 4)), "empty"),
+        ((torch.full((4, 4), float("nan")), torch.rand(4, 4)), "NaN"),
+    ],
+)
+def test_evaluator_bad_input_raises(args, message):
+    with pytest.raises(ValueError, match=message):
+        ConfidenceEvaluator().update(*args)
+
+
+def test_evaluator_settings_are_checked():
+    with pytest.raises(ValueError, match="threshold"):
+        ConfidenceEvaluator(threshold=float("nan"))
+    with pytest.raises(ValueError, match="convention"):
+        ConfidenceEvaluator(convention="paper")
+    with pytest.raises(ValueError, match="num_bins"):
+        ConfidenceEvaluator(num_bins=0)
+
+
+WORKER = """
+import sys, torch, torch.distributed as dist
+from focused_loss.metrics import ConfidenceEvaluator
+rank, init_file, out = int(sys.argv[1]), sys.argv[2], sys.argv[3]
+dist.init_process_group("gloo", init_method="file://" + init_file, rank=rank, world_size=2)
+data = torch.load(sys.argv[4])
+half = slice(0, 3) if rank == 0 else slice(3, None)
+ev = ConfidenceEvaluator()
+ev.update(data["conf"][half], data["error"][half], mask=data["mask"][half])
+ev.all_reduce()
+torch.save(ev.compute(), out)
+dist.destroy_process_group()
+"""
+
+
+def test_all_reduce_across_two_processes(tmp_path):
+    conf, error, mask = images(7)
+    torch.save({"conf": conf, "error": error, "mask": mask}, tmp_path / "data.pt")
+    script = tmp_path / "worker.py"
+    script.write_text(WORKER)
+    procs = [subprocess.Popen([sys.executable, str(script), str(rank), str(tmp_path / "init"),
+                               str(tmp_path / f"out{rank}.pt"), str(tmp_path / "data.pt")])
+             for rank in (0, 1)]
+    assert [p.wait(timeout=120) for p in procs] == [0, 0]
+    whole = ConfidenceEvaluator()
+    whole.update(conf, error, mask=mask)
+    for rank in (0, 1):
+        assert_same_metrics(torch.load(tmp_path / f"out{rank}.pt"), whole.compute())
+
+
+def test_regression_evaluator_pooled_and_per_image():
+    conf, error, mask = images(8)
+    g = torch.Generator().manual_seed(8)
+    target = torch.rand(conf.shape, generator=g) * 50
+    target[0, 0, 1, :7] = float("inf")
+    pred = target + torch.randn(conf.shape, generator=g) * 3
+    pred[0, 0, 1, :7] = 0.0
+    ev = RegressionEvaluator()
+    ev.update(pred[:4], target[:4], mask[:4])
+    other = RegressionEvaluator()
+    other.update(pred[4], target[4], mask[4])  # [1, H, W]: one image
+    other.update(pred[5, 0], target[5, 0], mask[5, 0])  # [H, W]: one image
+    result = ev.merge(other).compute()
+    pooled = regression_metrics(pred, target, mask)
+    per_image = [regression_metrics(p, t, m) for p, t, m in zip(pred, target, mask, strict=True)]
+    for key in ("epe", "bad1.0", "bad3.0", "bad5.0"):
+        assert result[key] == pytest.approx(pooled[key], rel=1e-12)
+        assert result[key + "_per_image" if key != "epe" else "epe_per_image"] == pytest.approx(
+            np.mean([m[key] for m in per_image]), rel=1e-12)
+    assert result["num_pixels"] == pooled["num_valid"]
+    assert result["num_images"] == 6
+
+
+def test_regression_evaluator_skips_empty_images():
+    pred, target = torch.rand(3, 5, 5), torch.rand(3, 5, 5)
+    target[1] = float("nan")
+    ev = RegressionEvaluator(thresholds=(0.5,))
+    with pytest.warns(RuntimeWarning, match="1 image"):
+        ev.update(pred, target)
+    result = ev.compute()
+    assert result["num_skipped"] == 1
+    assert result["epe_per_image"] == pytest.approx(
+        float((pred[[0, 2]] - target[[0, 2]]).abs().mean(dim=(1, 2)).mean()), rel=1e-6)
+    assert set(result) == {"epe", "bad0.5", "epe_per_image", "bad0.5_per_image", "num_images",
+                           "num_skipped", "num_pixels"}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ev.update(pred[0], target[0])  # a valid image: no warning

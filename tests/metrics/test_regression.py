@@ -1,0 +1,47 @@
+"""regression_metrics: known values, masking like the losses, bad input."""
+
+import pytest
+import torch
+
+from focused_loss.metrics import regression_metrics
+
+
+def test_known_values():
+    pred = torch.tensor([1.0, 2.0, 8.0, 0.0])
+    target = torch.tensor([1.5, 2.0, 4.0, 6.0])
+    result = regression_metrics(pred, target, thresholds=(0.5, 3.0, 5.0))
+    assert result == {"epe": pytest.approx((0.5 + 0 + 4 + 6) / 4), "bad0.5": 0.5,
+                      "bad3.0": 0.5, "bad5.0": 0.25, "num_valid": 4}
+
+
+def test_bad_is_strictly_greater():
+    result = regression_metrics(torch.tensor([3.0]), torch.tensor([0.0]), thresholds=(3.0,))
+    assert result["bad3.0"] == 0.0
+
+
+def test_invalid_pixels_are_ignored():
+    pred = torch.tensor([[1.0, 5.0], [2.0, 100.0]])
+    target = torch.tensor([[1.0, float("inf")], [4.0, float("nan")]])
+    mask = torch.tensor([[True, True], [True, True]])
+    result = regression_metrics(pred, target, mask)
+    assert result["epe"] == pytest.approx(1.0)
+    assert result["num_valid"] == 2
+    mask[1, 0] = False
+    assert regression_metrics(pred, target, mask)["epe"] == 0.0
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        ((torch.rand(3), torch.rand(4)), "same shape"),
+        ((torch.rand(3), torch.rand(3), torch.ones(2, dtype=torch.bool)), "mask must"),
+        ((torch.rand(0), torch.rand(0)), "empty"),
+        ((torch.tensor([float("nan")]), torch.tensor([1.0])), "not finite"),
+        ((torch.rand(2), torch.full((2,), float("inf"))), "no valid pixel"),
+        ((torch.rand(2), torch.rand(2), None, ()), "thresholds"),
+        ((torch.rand(2), torch.rand(2), None, (-1.0,)), "thresholds"),
+    ],
+)
+def test_bad_input_raises(args, message):
+    with pytest.raises(ValueError, match=message):
+        regression_metrics(*args)
