@@ -36,7 +36,8 @@ CONFIDENCE_CMAP = "gray"  # dark = low confidence, as in the paper's figures
 
 def _to_numpy_2d(x: Tensor | np.ndarray) -> np.ndarray:
     array = x.detach().float().cpu().numpy() if isinstance(x, Tensor) else np.asarray(x)
-    array = np.squeeze(array)
+    while array.ndim > 2 and array.shape[0] == 1:  # [1,H,W], [1,1,H,W] -> [H,W]
+        array = array[0]
     if array.ndim != 2:
         raise ValueError(f"expected one single-channel image, got shape {array.shape}")
     return array.astype(np.float64)

@@ -1,0 +1,100 @@
+"""Table layout, atomic writers, oracle ROC, colour maps, resolution parsing and rescaling."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from focused_stereo.errors import UserError
+from focused_stereo.plots import (
+    PanelRow,
+    RocCurve,
+    colorize,
+    confidence_to_gray,
+    oracle_curve,
+    save_panel,
+    save_roc_plot,
+)
+from focused_stereo.predict import parse_resolution, resize_prediction
+from focused_stereo.report import format_table, write_metrics_json, write_report
+from PIL import Image
+
+PAPER_HEADER = ("| Method | γ | AUC_opt | AUC_avr | ratio | EPE | 1px Error | 3px Error | "
+                "5px Error | D1-all |")
+
+
+def test_table_has_the_papers_columns_and_dashes_for_missing_values():
+    models = {
+        "baseline": {"epe": 1.6689, "bad1": 0.196, "bad3": 0.07836, "bad5": 0.05235,
+                     "d1_all": 0.07, "auc_avr": None, "auc_opt": None, "ratio": None,
+                     "gamma": None},
+        "focused γ=0": {"epe": 1.4436, "bad1": 0.142, "bad3": 0.06488, "bad5": 0.04609,
+                        "d1_all": 0.06, "auc_avr": 0.0478, "auc_opt": 0.0106, "ratio": 0.2218,
+                        "gamma": 0.0},
+    }
+    lines = format_table(models).splitlines()
+    assert lines[0] == PAPER_HEADER
+    assert lines[2] == "| baseline | - | - | - | - | 1.6689 | 0.1960 | 0.0784 | 0.0524 | 0.0700 |"
+    assert lines[3].startswith("| focused γ=0 | 0 | 0.0106 | 0.0478 | 0.2218 | 1.4436 |")
+    assert len(lines) == 4
+
+
+def test_kitti_columns_appear_with_d1_bg_fg():
+    table = format_table({"m": {"epe": 1.0, "d1_all": 0.1, "d1_bg": 0.05, "d1_fg": 0.3}})
+    assert table.splitlines()[0].endswith("| D1-all | D1-bg | D1-fg |")
+    assert table.splitlines()[2].endswith("| 0.1000 | 0.0500 | 0.3000 |")
+
+
+def test_report_and_json_are_written_whole(tmp_path):
+    metrics = {"models": {"m": {"epe": 2.0}}, "dataset": "d", "resolution": [576, 960],
+               "num_images": 3, "conventions": {"disparity_reduction": "pooled",
+                                                "roc_threshold": 1.0}}
+    write_metrics_json(tmp_path / "metrics.json", metrics)
+    assert json.loads((tmp_path / "metrics.json").read_text()) == metrics
+    write_report(tmp_path / "report.md", metrics, title="T", roc_image="roc.png",
+                 panels=["panels/a.png"], notes=["a note"])
+    text = (tmp_path / "report.md").read_text()
+    assert text.startswith("# T\n") and "pooled" in text and "a note" in text
+    assert "![ROC curves](roc.png)" in text and "(panels/a.png)" in text
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["metrics.json", "report.md"]
+
+
+def test_oracle_curve_hand_computed():
+    # eps = 0.2: the 80 % correct pixels come first, errors only beyond density 0.8.
+    curve = oracle_curve([0.5, 0.8, 0.9, 1.0], 0.2)
+    assert curve == pytest.approx([0.0, 0.0, 0.1 / 0.9, 0.2])
+
+
+def test_colour_maps():
+    rgb = colorize(torch.tensor([[0.0, 1.0, 2.0]]), vmax=2.0,
+                   valid=torch.tensor([[True, True, False]]))
+    assert rgb.shape == (1, 3, 3) and rgb.dtype == np.uint8
+    assert rgb[0, 2].tolist() == [0, 0, 0]  # invalid pixels are black
+    assert rgb[0, 1].sum() > rgb[0, 0].sum()  # larger disparity is brighter in magma
+    assert confidence_to_gray(torch.tensor([[0.0, 0.5, 1.0]])).tolist() == [[0, 128, 255]]
+
+
+def test_plots_write_pngs(tmp_path):
+    curve = RocCurve([0.5, 1.0], [0.1, 0.2], 0.2)
+    save_roc_plot({"a": curve, "b": curve}, tmp_path / "roc.png")
+    assert Image.open(tmp_path / "roc.png").format == "PNG"
+    disparity = torch.rand(1, 16, 24) * 5
+    rows = [PanelRow("a", disparity, torch.rand(1, 16, 24)), PanelRow("b", disparity, None)]
+    save_panel(tmp_path / "panels" / "p.png", reference=torch.rand(3, 16, 24), target=disparity,
+               valid=torch.ones(1, 16, 24, dtype=torch.bool), rows=rows, title="x")
+    assert Image.open(tmp_path / "panels" / "p.png").format == "PNG"
+
+
+def test_parse_resolution_is_height_by_width():
+    assert parse_resolution("576x960") == (576, 960)
+    for bad in ("960", "ax3", "0x5", "-1x4"):
+        with pytest.raises(UserError, match="HEIGHTxWIDTH"):
+            parse_resolution(bad)
+
+
+def test_resized_disparity_scales_with_the_width():
+    disparity = torch.full((1, 1, 4, 8), 3.0)
+    assert torch.equal(resize_prediction(disparity, (4, 8)), disparity)
+    up = resize_prediction(disparity, (6, 16))
+    assert up.shape == (1, 1, 6, 16)
+    torch.testing.assert_close(up, torch.full((1, 1, 6, 16), 6.0))
