@@ -99,11 +99,11 @@ def _closed_form(e: Tensor, variance: LinearVariance, gamma: float) -> Tensor:
     qa = k * k * (1.0 - gamma)
     qb = k * (e - a + 2.0 * gamma * a)
     qc = -gamma * a * a
-    if qa == 0.0:  # gamma = 1: the quadratic is linear, qb > 0 there since e >= 0 and a > 0
-        roots = (-qc / qb).unsqueeze(-1)
-    else:
-        sqrt_disc = torch.sqrt(qb * qb - 4.0 * qa * qc)  # NaN for complex roots: never chosen
-        roots = torch.stack(((-qb + sqrt_disc) / (2.0 * qa), (-qb - sqrt_disc) / (2.0 * qa)), -1)
+    # Cancellation-free roots q / qa and qc / q, q = -(qb + sign(qb) sqrt(disc)) / 2: the naive
+    # formula loses the small root entirely for tiny gamma. Complex roots give NaN, never chosen.
+    sqrt_disc = torch.sqrt(qb * qb - 4.0 * qa * qc)
+    q = -0.5 * (qb + torch.where(qb >= 0, sqrt_disc, -sqrt_disc))
+    roots = torch.stack((q / qa if qa != 0.0 else torch.full_like(q, math.nan), qc / q), dim=-1)
     inside = (roots >= 0) & (roots <= 1)
     roots = torch.where(inside, roots, torch.full_like(roots, math.nan))
     ends = torch.tensor([0.0, 1.0], dtype=e.dtype, device=e.device).expand(*e.shape, 2)

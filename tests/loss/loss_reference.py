@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 
@@ -15,6 +17,9 @@ class ConstantVariance(VarianceMap):
 
     def __init__(self, value: float = 1.0) -> None:
         self.value = value
+
+    def __repr__(self) -> str:
+        return f"ConstantVariance({self.value})"
 
     @property
     def b_min(self) -> float:
@@ -38,7 +43,10 @@ class SquarePrior(Prior):
 
     @property
     def log_normalizer(self) -> float:
-        return -torch.log(torch.tensor(3.0)).item()
+        return -math.log(3.0)
+
+    def __repr__(self) -> str:
+        return "SquarePrior()"
 
 
 def reference_loss(

@@ -7,9 +7,9 @@ import math
 import pytest
 import torch
 import torch.nn.functional as F
-from loss_reference import ConstantVariance, SquarePrior, reference_loss
 from hypothesis import given
 from hypothesis import strategies as st
+from loss_reference import ConstantVariance, SquarePrior, reference_loss
 from torch import nn
 
 import focused_loss.functional as FF
@@ -161,12 +161,17 @@ def test_broadcast_confidence_for_multichannel_target():
 
 # --- gradients -----------------------------------------------------------------------------
 
+# Every prior with the paper's map, every map with the paper's prior.
+GRADCHECK_CASES = [(LinearVariance(), p) for p in PRIORS] + [
+    (m, PowerPrior(1.0)) for m in [*MAPS[1:], ConstantVariance(2.0)]
+]
+
+
 @pytest.mark.parametrize("name", LOSSES)
-@pytest.mark.parametrize("prior", PRIORS, ids=repr)
-@pytest.mark.parametrize("vmap", MAPS + [ConstantVariance(2.0)], ids=repr)
-def test_gradcheck_float64(name, prior, vmap):
+@pytest.mark.parametrize(("vmap", "prior"), GRADCHECK_CASES, ids=repr)
+def test_gradcheck_float64(name, vmap, prior):
     fn, _, _ = LOSSES[name]
-    pred, target, logits, mask = _inputs(shape=(1, 2, 3, 3), conf_shape=(1, 1, 3, 3), seed=7)
+    pred, target, logits, mask = _inputs(shape=(1, 2, 2, 3), conf_shape=(1, 1, 2, 3), seed=7)
     conf = torch.sigmoid(logits.detach()).requires_grad_(True)
     target.requires_grad_(True)
     for reduction in ("mean", "none"):

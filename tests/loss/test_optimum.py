@@ -1,0 +1,97 @@
+"""optimal_confidence: the paper's section 3.4 values and global optimality."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+import focused_loss.functional as FF
+from focused_loss import (
+    BetaPrior,
+    ExponentialVariance,
+    LinearVariance,
+    PowerPrior,
+    UniformPrior,
+    optimal_confidence,
+)
+from focused_loss.optimum import _numeric
+
+
+def _loss_at(error: torch.Tensor, c: torch.Tensor, vmap, prior) -> torch.Tensor:
+    """Per-element focused L1 at confidence c, through the public loss (float64)."""
+    return FF.focused_l1_loss(
+        torch.zeros_like(error), error, c, variance=vmap, prior=prior, reduction="none"
+    )
+
+
+def test_paper_section_3_4_values():
+    vmap = LinearVariance(k=4.0, a=5.0)
+    e = torch.tensor([10.0, 0.1])
+    assert optimal_confidence(e, variance=vmap, prior=PowerPrior(0.0)).tolist() == [0.0, 1.0]
+    c = optimal_confidence(torch.tensor([10.0]), variance=vmap, prior=PowerPrior(1.0))
+    torch.testing.assert_close(c, torch.tensor([25.0 / 60.0]))
+    assert abs(c.item() - 0.42) < 0.005
+
+
+def test_uniform_prior_interior_optimum():
+    # gamma = 0: stationary point c = (a - e) / k, i.e. b(c*) = e, when it lies inside [0, 1].
+    e = torch.tensor([2.0, 3.0, 4.5], dtype=torch.float64)
+    c = optimal_confidence(e, variance=LinearVariance(4.0, 5.0), prior=UniformPrior())
+    torch.testing.assert_close(c, (5.0 - e) / 4.0)
+
+
+@given(
+    st.floats(0.0, 50.0),
+    st.floats(0.0, 6.0),
+    st.floats(0.5, 6.0),
+    st.floats(1.01, 4.0),
+    st.lists(st.floats(0.0, 1.0), min_size=1, max_size=16),
+)
+def test_closed_form_is_never_beaten(error, gamma, k, a_over_k, others):
+    vmap, prior = LinearVariance(k=k, a=k * a_over_k), PowerPrior(gamma)
+    e = torch.tensor([error], dtype=torch.float64)
+    c_star = optimal_confidence(e, variance=vmap, prior=prior)
+    assert 0.0 <= c_star.item() <= 1.0
+    best = _loss_at(e, c_star, vmap, prior)
+    trial = torch.tensor(others + [0.0, 1.0], dtype=torch.float64)
+    values = _loss_at(e.expand_as(trial), trial, vmap, prior)
+    assert torch.all(best <= values + 1e-9 * (1 + values.abs()))
+
+
+@given(
+    st.floats(0.0, 30.0),
+    st.sampled_from([
+        (ExponentialVariance(1.0, 5.0), PowerPrior(1.0)),
+        (ExponentialVariance(0.5, 8.0), BetaPrior(0.5, 0.5)),
+        (LinearVariance(4.0, 5.0), BetaPrior(3.0, 2.0)),
+        (LinearVariance(2.0, 2.5), BetaPrior(1.0, 1.0)),
+    ]),
+)
+def test_numeric_solver_is_never_beaten_on_a_fine_grid(error, case):
+    vmap, prior = case
+    e = torch.tensor([error], dtype=torch.float64)
+    c_star = optimal_confidence(e, variance=vmap, prior=prior)
+    grid = torch.linspace(0.0, 1.0, 4001, dtype=torch.float64)
+    # the solver uses the exact (unclamped) prior, so compare with the exact loss on the grid
+    exact = e / vmap(grid) + vmap.log_b(grid) + prior.neg_log_prob(grid)
+    at_star = e / vmap(c_star) + vmap.log_b(c_star) + prior.neg_log_prob(c_star)
+    assert at_star.item() <= exact.min().item() + 1e-9
+
+
+@pytest.mark.parametrize("gamma", [0.0, 0.5, 1.0, 2.0, 5.0])
+def test_numeric_solver_agrees_with_closed_form(gamma):
+    vmap, prior = LinearVariance(4.0, 5.0), PowerPrior(gamma)
+    e = torch.linspace(0.0, 20.0, 41, dtype=torch.float64)
+    torch.testing.assert_close(
+        _numeric(e, vmap, prior), optimal_confidence(e, variance=vmap, prior=prior),
+        atol=1e-6, rtol=0,
+    )
+
+
+def test_shape_dtype_and_strings():
+    e = torch.rand(2, 1, 3, 4)
+    c = optimal_confidence(e, variance="exponential", prior="beta")
+    assert c.shape == e.shape and c.dtype == torch.float32 and not c.requires_grad
+    assert torch.all((c >= 0) & (c <= 1))
