@@ -68,7 +68,7 @@ from focused_stereo.distributed import (
 from focused_stereo.errors import CheckpointError, ConfigError, TrainingError, UserError
 from focused_stereo.metrics import DisparityEvaluator
 
-__all__ = ["TrainResult", "train", "weights_at"]
+__all__ = ["TrainResult", "rank_weights", "train", "weights_at"]
 
 # Sections that fix what a step computes: resuming with other values would not continue the run.
 _RESUME_SECTIONS = ("data", "model", "loss", "optim")
@@ -100,6 +100,17 @@ def weights_at(schedule: Sequence[tuple[int, Sequence[float]]], step: int) -> li
             break
         current = weights
     return list(current)
+
+
+def rank_weights(weights: Sequence[float], counts: Sequence[float], world_size: int) -> list[float]:
+    """Per-scale weights that turn one process's *summed* loss into its share of the global mean.
+
+    With ``n_s`` the valid pixels of scale ``s`` over all ``W`` processes, a process whose summed
+    scale losses are ``S_s`` uses ``w_s * W / n_s``: DDP's average of the ``W`` gradients is then
+    the gradient of ``sum_s w_s * (sum over processes of S_s) / n_s``, the global-batch mean.
+    A scale without valid pixels contributes 0.
+    """
+    return [w * world_size / max(n, 1.0) for w, n in zip(weights, counts, strict=True)]
 
 
 class _Log:
@@ -324,9 +335,7 @@ class _Trainer:
         logits = None if output.logits is None else [c.float() for c in output.logits]
         counts = _global_counts(predictions, target, valid, ctx)
         scheduled = weights_at(self.cfg.loss.weight_schedule, self.step)
-        self.loss_fn.weights = [
-            w * world / max(n, 1.0) for w, n in zip(scheduled, counts, strict=True)
-        ]
+        self.loss_fn.weights = rank_weights(scheduled, counts, world)
         loss = self.loss_fn(predictions, target, logits=logits, mask=valid)
         # The sum over processes of these per-process losses / W is the global-batch loss; every
         # process sees the same value, so all stop together on a non-finite one.

@@ -1,9 +1,11 @@
 """Shared fixtures of the training tests: a configuration small enough for a step in ~0.1 s."""
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 
 import pytest
+import torch
 from focused_stereo.config import TrainConfig, load_config
+from focused_stereo.train import TrainResult, train
 
 TINY = (
     "data.size=[64, 64]",
@@ -26,11 +28,30 @@ TINY = (
 )
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_intra_op_thread():
+    """Tiny models gain nothing from threads, and on a shared 2-core machine OpenMP threads that
+    wait for each other made these tests ~10x slower; restored afterwards for other folders."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def make_tiny_config(*overrides: str) -> TrainConfig:
+    return load_config("cpu-small", overrides=[*TINY, *overrides])
+
+
 @pytest.fixture
 def tiny_config() -> Callable[..., TrainConfig]:
     """``tiny_config("loss.gamma=0.0", ...)``: the cpu-small preset shrunk, plus overrides."""
+    return make_tiny_config
 
-    def make(*overrides: str, base: Sequence[str] = TINY) -> TrainConfig:
-        return load_config("cpu-small", overrides=[*base, *overrides])
 
-    return make
+@pytest.fixture(scope="session")
+def straight_run(tmp_path_factory) -> tuple[TrainConfig, TrainResult]:
+    """An uninterrupted 4-step focused-L1 run crossing an epoch (3 batches each), a learning-rate
+    milestone (step 2) and a weight-schedule change (step 3); checkpoints at steps 2 and 4."""
+    cfg = make_tiny_config("data.length=6", "train.keep_checkpoints=5")
+    result = train(cfg, tmp_path_factory.mktemp("straight"), progress=False)
+    return cfg, result

@@ -1,0 +1,218 @@
+"""The training loop: run folder, exact resume (in-process and after a kill), failure modes."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+
+import pytest
+import torch
+from focused_stereo.build import build_loss
+from focused_stereo.checkpoint import load_model, read_checkpoint
+from focused_stereo.config import load_config, save_config
+from focused_stereo.errors import CheckpointError, TrainingError, UserError
+from focused_stereo.models import Prediction
+from focused_stereo.train import rank_weights, train, weights_at
+
+from focused_loss.multiscale import downsample_target
+
+
+def assert_same_state(path_a, path_b):
+    """Model weights, optimiser moments and scheduler of two checkpoints are bit-identical."""
+    a, b = read_checkpoint(path_a), read_checkpoint(path_b)
+    assert a["step"] == b["step"]
+    assert a["model"].keys() == b["model"].keys()
+    for key in a["model"]:
+        assert torch.equal(a["model"][key], b["model"][key]), key
+    moments = zip(a["optimizer"]["state"].values(), b["optimizer"]["state"].values(), strict=True)
+    for state_a, state_b in moments:
+        assert torch.equal(state_a["exp_avg"], state_b["exp_avg"])
+        assert torch.equal(state_a["exp_avg_sq"], state_b["exp_avg_sq"])
+    assert a["scheduler"] == b["scheduler"]
+
+
+def test_run_folder_holds_config_log_and_checkpoints(straight_run):
+    cfg, result = straight_run
+    run_dir = result.run_dir
+    assert result.step == 4 and result.checkpoint == run_dir / "checkpoints" / "last.pt"
+    assert load_config(run_dir / "config.yaml") == cfg
+    records = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
+    train_records = [r for r in records if r["kind"] == "train"]
+    assert [r["step"] for r in train_records] == [1, 2, 3, 4]
+    assert all(r["loss"] > 0 and r["epe"] >= 0 for r in train_records)
+    # Milestone at step 2 halves the learning rate (cpu-small's optim.gamma is 0.5).
+    assert [r["lr"] for r in train_records] == [1e-3, 5e-4, 5e-4, 5e-4]
+    (val,) = [r for r in records if r["kind"] == "val"]
+    assert val["step"] == 4 and val == {"kind": "val", "step": 4, **result.metrics}
+    assert set(result.metrics) == {"epe", "bad1", "bad3", "bad5", "auc_avr", "auc_opt", "ratio"}
+    snapshots = sorted(p.name for p in (run_dir / "checkpoints").iterdir())
+    assert snapshots == ["last.pt", "step_0000002.pt", "step_0000004.pt"]
+    assert read_checkpoint(run_dir / "checkpoints" / "step_0000002.pt")["step"] == 2
+
+
+def test_final_checkpoint_loads_as_an_eval_model(straight_run):
+    cfg, result = straight_run
+    model, loaded_cfg = load_model(result.checkpoint)
+    assert loaded_cfg == cfg and not model.training
+    prediction = model(torch.rand(1, 3, 64, 64), torch.rand(1, 3, 64, 64))
+    assert isinstance(prediction, Prediction) and prediction.confidence is not None
+
+
+def test_resume_in_process_gives_the_same_weights(straight_run, tiny_config, tmp_path):
+    cfg, result = straight_run
+    half = tiny_config("data.length=6", "train.keep_checkpoints=5", "train.iterations=2")
+    train(half, tmp_path, progress=False)
+    resumed = train(cfg, tmp_path, resume=True, progress=False)
+    assert resumed.step == 4
+    assert_same_state(resumed.checkpoint, result.checkpoint)
+    steps = [json.loads(line)["step"] for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert steps == [1, 2, 2, 2, 3, 4, 4]  # train 1-2, val 2, resume 2, train 3-4, val 4
+
+
+KILL_AFTER_CHECKPOINT = """
+import os, signal, sys
+import focused_stereo.train as training
+from focused_stereo.config import load_config
+
+real_save = training.atomic_save
+
+def save_then_die(state, path):
+    real_save(state, path)
+    if state["step"] == int(sys.argv[3]):
+        os.kill(os.getpid(), signal.SIGKILL)  # no clean-up: as if the machine went away
+
+training.atomic_save = save_then_die
+training.train(load_config(sys.argv[1]), sys.argv[2], progress=False)
+"""
+
+
+def test_resume_after_a_killed_process_gives_the_same_weights(straight_run, tmp_path):
+    cfg, result = straight_run
+    config_path = tmp_path / "cfg.yaml"
+    save_config(cfg, config_path)
+    script = tmp_path / "killed.py"
+    script.write_text(KILL_AFTER_CHECKPOINT)
+    run_dir = tmp_path / "run"
+    # Bit-identical CPU results need the same number of intra-op threads in both processes.
+    env = {**os.environ, "OMP_NUM_THREADS": str(torch.get_num_threads())}
+    process = subprocess.run(
+        [sys.executable, str(script), str(config_path), str(run_dir), "2"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert process.returncode == -signal.SIGKILL, process.stderr[-2000:]
+    assert read_checkpoint(run_dir / "checkpoints" / "last.pt")["step"] == 2
+    resumed = train(cfg, run_dir, resume=True, progress=False)
+    assert_same_state(resumed.checkpoint, result.checkpoint)
+
+
+def test_resuming_a_finished_run_changes_nothing(straight_run, tmp_path):
+    cfg, result = straight_run
+    copy = tmp_path / "copy"
+    (copy / "checkpoints").mkdir(parents=True)
+    (copy / "checkpoints" / "last.pt").write_bytes(result.checkpoint.read_bytes())
+    again = train(cfg, copy, resume=True, progress=False)
+    assert again.step == 4 and again.metrics == result.metrics
+    assert_same_state(again.checkpoint, result.checkpoint)
+
+
+def test_non_finite_loss_stops_with_the_step_and_keeps_the_last_checkpoint(tiny_config, tmp_path):
+    # From the milestone at step 2 on, the learning rate is 1e27: the weights blow up.
+    cfg = tiny_config("optim.gamma=1e30", "train.iterations=8", "train.keep_checkpoints=0")
+    with pytest.raises(TrainingError, match=r"non-finite (loss|weights).* step \d+") as info:
+        train(cfg, tmp_path, progress=False)
+    assert "\n" not in str(info.value) and "last.pt" in str(info.value)
+    state = read_checkpoint(tmp_path / "checkpoints" / "last.pt")
+    assert state["step"] == 2
+    assert all(torch.isfinite(v).all() for v in state["model"].values())
+    assert [p.name for p in (tmp_path / "checkpoints").iterdir()] == ["last.pt"]  # no temp files
+
+
+def test_existing_run_is_not_overwritten(straight_run, tmp_path):
+    cfg, result = straight_run
+    before = result.checkpoint.read_bytes()
+    with pytest.raises(UserError, match="already holds a run"):
+        train(cfg, result.run_dir, progress=False)
+    assert result.checkpoint.read_bytes() == before
+
+
+def test_resume_refuses_another_configuration(straight_run, tiny_config):
+    cfg, result = straight_run
+    other = tiny_config("data.length=6", "loss.gamma=0.0")
+    with pytest.raises(CheckpointError, match=r"loss\.gamma: 1\.0 -> 0\.0"):
+        train(other, result.run_dir, resume=True, progress=False)
+
+
+def test_resume_without_checkpoint(tiny_config, tmp_path):
+    with pytest.raises(CheckpointError, match="checkpoint not found"):
+        train(tiny_config(), tmp_path, resume=True, progress=False)
+    assert not (tmp_path / "log.jsonl").exists()
+
+
+def test_bad_dataset_root_writes_nothing(tiny_config, tmp_path):
+    cfg = tiny_config("data.dataset=flyingthings3d", f"data.root={tmp_path / 'nowhere'}")
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        train(cfg, tmp_path / "run", progress=False)
+    assert not (tmp_path / "run").exists()
+
+
+def test_fine_tuning_starts_from_a_baseline_checkpoint(tiny_config, tmp_path):
+    baseline = train(
+        tiny_config("loss.name=l1", "train.iterations=1"), tmp_path / "l1", progress=False
+    )
+    focused = tiny_config("train.iterations=0", f"train.init_from={baseline.checkpoint}")
+    result = train(focused, tmp_path / "focused", progress=False)
+    source, target = read_checkpoint(baseline.checkpoint), read_checkpoint(result.checkpoint)
+    assert any(k.startswith("confidence_heads.") for k in target["model"])
+    for key, value in source["model"].items():
+        assert torch.equal(value, target["model"][key]), key
+    wider = tiny_config("model.width=0.125", f"train.init_from={baseline.checkpoint}")
+    with pytest.raises(CheckpointError, match=r"model\.width: 0\.0625 -> 0\.125"):
+        train(wider, tmp_path / "wider", progress=False)
+
+
+def test_weight_schedule_lookup():
+    schedule = [(0, [1.0, 0.5]), (10, [1.0, 0.25]), (20, [1.0, 0.0])]
+    assert weights_at(schedule, 0) == [1.0, 0.5]
+    assert weights_at(schedule, 9) == [1.0, 0.5]
+    assert weights_at(schedule, 10) == [1.0, 0.25]
+    assert weights_at(schedule, 10_000) == [1.0, 0.0]
+
+
+def test_per_process_losses_average_to_the_global_mean(tiny_config):
+    """Two simulated processes with different numbers of valid pixels: the mean of their
+    gradients under rank_weights equals the gradient of the global-batch mean loss."""
+    cfg = tiny_config("loss.name=focused-l1", "loss.gamma=0.5")
+    generator = torch.Generator().manual_seed(0)
+    sizes = [(64 >> s, 64 >> s) for s in range(7)]
+    scheduled = [1.0, 0.5, 0.25, 0.125, 0.1, 0.1, 0.1]
+    preds = [torch.randn(4, 1, *s, generator=generator, requires_grad=True) for s in sizes]
+    logits = [torch.randn(4, 1, *s, generator=generator, requires_grad=True) for s in sizes]
+    target = torch.rand(4, 1, 64, 64, generator=generator) * 4
+    valid = torch.rand(4, 1, 64, 64, generator=generator) < 0.5
+    valid[2:] &= torch.rand(2, 1, 64, 64, generator=generator) < 0.01  # process 1: much sparser
+
+    mean_loss = build_loss(cfg, reduction="mean")
+    mean_loss.weights = scheduled
+    reference = torch.autograd.grad(
+        mean_loss(preds, target, logits=logits, mask=valid), [*preds, *logits]
+    )
+
+    halves = [slice(0, 2), slice(2, 4)]
+    counts = [  # what _global_counts all-reduces
+        sum(float(downsample_target(target[h], valid[h], size)[1].sum()) for h in halves)
+        for size in sizes
+    ]
+    summed = build_loss(cfg, reduction="sum")
+    summed.weights = rank_weights(scheduled, counts, world_size=2)
+    gradients = []
+    for h in halves:
+        loss = summed(
+            [p[h] for p in preds], target[h], logits=[c[h] for c in logits], mask=valid[h]
+        )
+        gradients.append(torch.autograd.grad(loss, [*preds, *logits]))
+    for rank0, rank1, expected in zip(*gradients, reference, strict=True):
+        torch.testing.assert_close((rank0 + rank1) / 2, expected, rtol=1e-5, atol=1e-8)
