@@ -27,6 +27,7 @@ Every left pixel has ground truth, so ``valid`` is all True.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Protocol
@@ -176,14 +177,14 @@ class Ellipse:
     angle: float
 
     def contains(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        cos, sin = np.cos(self.angle), np.sin(self.angle)
+        cos, sin = math.cos(self.angle), math.sin(self.angle)
         dx, dy = x - self.cx, y - self.cy
         return ((dx * cos + dy * sin) / self.rx) ** 2 + ((dy * cos - dx * sin) / self.ry) ** 2 <= 1
 
     def bounds(self) -> tuple[float, float, float, float]:
-        cos, sin = np.cos(self.angle), np.sin(self.angle)
-        half_w = np.hypot(self.rx * cos, self.ry * sin)
-        half_h = np.hypot(self.rx * sin, self.ry * cos)
+        cos, sin = math.cos(self.angle), math.sin(self.angle)
+        half_w = math.hypot(self.rx * cos, self.ry * sin)
+        half_h = math.hypot(self.rx * sin, self.ry * cos)
         return self.cx - half_w, self.cx + half_w, self.cy - half_h, self.cy + half_h
 
 
@@ -224,13 +225,16 @@ class ValueNoise:
         rows, cols = self.lattice.shape
         gx = np.clip((u - self.origin) / self.spacing, 0, cols - 1.001)
         gy = np.clip(v / self.spacing, 0, rows - 1.001)
-        ix, iy = gx.astype(np.int64), gy.astype(np.int64)
-        fx, fy = gx - ix, gy - iy
+        x_floor, y_floor = np.floor(gx), np.floor(gy)  # float floors: float32 stays float32
+        fx, fy = gx - x_floor, gy - y_floor
         fx, fy = fx * fx * (3 - 2 * fx), fy * fy * (3 - 2 * fy)
+        # v may be a column [R, 1] broadcast against u [R, C]
+        base = y_floor.astype(np.int32) * cols + x_floor.astype(np.int32)
         flat = self.lattice.ravel()
-        base = iy * cols + ix
-        top = flat[base] + fx * (flat[base + 1] - flat[base])
-        bottom = flat[base + cols] + fx * (flat[base + cols + 1] - flat[base + cols])
+        corner = flat.take(base)
+        top = corner + fx * (flat.take(base + 1) - corner)
+        corner = flat.take(base + cols)
+        bottom = corner + fx * (flat.take(base + cols + 1) - corner)
         return top + fy * (bottom - top)
 
 
@@ -241,7 +245,7 @@ class Stripes:
     phase: float
 
     def __call__(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-        t = u * np.cos(self.angle) + v * np.sin(self.angle)
+        t = u * math.cos(self.angle) + v * math.sin(self.angle)
         return 0.5 + 0.5 * np.sin(t * (2 * np.pi / self.period) + self.phase)
 
 
@@ -251,7 +255,7 @@ class Checkers:
     period: float
 
     def __call__(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-        cos, sin = np.cos(self.angle), np.sin(self.angle)
+        cos, sin = math.cos(self.angle), math.sin(self.angle)
         k = np.pi / self.period
         wave = np.sin((u * cos + v * sin) * k) * np.sin((v * cos - u * sin) * k)
         return 0.5 + 0.5 * np.tanh(4 * wave)  # smooth edges: squares without aliasing
@@ -264,7 +268,7 @@ class Gradient:
     offset: float
 
     def __call__(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-        t = u * np.cos(self.angle) + v * np.sin(self.angle)
+        t = u * math.cos(self.angle) + v * math.sin(self.angle)
         return np.clip(0.5 + (t - self.offset) / self.length, 0, 1)
 
 
@@ -286,16 +290,18 @@ class Texture:
         return not self.patterns
 
     def __call__(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """Colours ``[3, n]`` float32 at surface coordinates ``u, v`` ``[n]``."""
-        low = np.asarray(self.low, dtype=np.float32)[:, None]
+        """Colours ``[3, *shape]`` float32 at surface coordinates ``u, v`` (broadcast together)."""
+        shape = np.broadcast_shapes(np.shape(u), np.shape(v))
+        low = np.asarray(self.low, dtype=np.float32).reshape(3, *[1] * len(shape))
         if self.flat:
-            return np.repeat(low, u.size, axis=1)
+            return np.broadcast_to(low, (3, *shape)).copy()
         u32, v32 = u.astype(np.float32, copy=False), v.astype(np.float32, copy=False)
         value = self.bias + sum(
             w * p(u32, v32) for p, w in zip(self.patterns, self.weights, strict=True)
         )
-        value = np.clip(value, 0, 1).astype(np.float32)
-        return low + (np.asarray(self.high, dtype=np.float32)[:, None] - low) * value[None]
+        value = np.clip(np.broadcast_to(value, shape), 0, 1).astype(np.float32, copy=False)
+        high = np.asarray(self.high, dtype=np.float32).reshape(low.shape)
+        return low + (high - low) * value[None]
 
 
 @dataclass(frozen=True)
@@ -371,14 +377,17 @@ def visible_surface(
 
 def _shade(scene: Scene, label: np.ndarray, u: np.ndarray, rows: np.ndarray) -> np.ndarray:
     """Colours ``[3, R, C]`` of the surface points ``(u, rows)`` of the labelled layers."""
-    image = np.empty((3, u.size), dtype=np.float32)
-    v = np.broadcast_to(rows[:, None], u.shape).ravel()
-    flat_label, flat_u = label.ravel(), u.ravel()
+    image = np.empty((3, *u.shape), dtype=np.float32)
     for index, layer in enumerate(scene.layers):
-        where = np.flatnonzero(flat_label == index)
-        if where.size:
-            image[:, where] = layer.texture(flat_u[where], v[where])
-    return image.reshape(3, *u.shape)
+        mine = label == index
+        row_hits, col_hits = np.flatnonzero(mine.any(1)), np.flatnonzero(mine.any(0))
+        if row_hits.size == 0:
+            continue
+        # dense evaluation on the layer's bounding window beats gathering scattered pixels
+        window = (slice(row_hits[0], row_hits[-1] + 1), slice(col_hits[0], col_hits[-1] + 1))
+        colours = layer.texture(u[window], rows[window[0], None])
+        np.copyto(image[:, window[0], window[1]], colours, where=mine[window])
+    return image
 
 
 def _local_deviation(image: np.ndarray, window: int) -> np.ndarray:
