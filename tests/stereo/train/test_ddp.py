@@ -1,0 +1,77 @@
+"""Two gloo processes under torchrun train the same model as one process with their global batch.
+
+What is compared: the weights after 3 steps of (a) ``torchrun --nproc_per_node=2`` with
+``train.batch_size=2`` and (b) one process with ``train.batch_size=4``. The data order makes the
+two processes' batches at each step the halves of the single process's batch, and the loss
+normalisation (``rank_weights``) makes DDP's gradient average the global-batch mean gradient
+even though the halves have different numbers of valid pixels (``data.holdout`` is not used;
+the crop keeps every pixel valid, so unequal counts are exercised by the unit test of
+``rank_weights`` in test_train.py). The results agree up to floating-point summation order,
+not bit for bit.
+"""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+
+import torch
+from focused_stereo.checkpoint import read_checkpoint
+from focused_stereo.config import save_config
+from focused_stereo.train import train
+
+WORKER = """
+import sys
+import torch
+torch.set_num_threads(1)
+from focused_stereo.config import load_config
+from focused_stereo.train import train
+train(load_config(sys.argv[1]), sys.argv[2], progress=False)
+"""
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def test_two_gloo_processes_match_one_process_on_the_global_batch(tiny_config, tmp_path):
+    common = ("data.length=8", "train.iterations=3", "train.ckpt_every=0", "loss.gamma=0.5")
+    single = train(tiny_config(*common, "train.batch_size=4"), tmp_path / "single", progress=False)
+
+    config_path = tmp_path / "ddp.yaml"
+    save_config(tiny_config(*common, "train.batch_size=2"), config_path)
+    script = tmp_path / "worker.py"
+    script.write_text(WORKER)
+    command = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nnodes=1",
+        "--nproc_per_node=2",
+        "--master_addr=127.0.0.1",
+        f"--master_port={free_port()}",
+        str(script),
+        str(config_path),
+        str(tmp_path / "ddp"),
+    ]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    process = subprocess.run(command, env=env, capture_output=True, text=True, timeout=180)
+    assert process.returncode == 0, process.stderr[-3000:]
+
+    ddp_state = read_checkpoint(tmp_path / "ddp" / "checkpoints" / "last.pt")
+    single_state = read_checkpoint(single.checkpoint)
+    assert ddp_state["step"] == single_state["step"] == 3
+    assert ddp_state["data"]["world_size"] == 2
+    for key, value in single_state["model"].items():
+        torch.testing.assert_close(ddp_state["model"][key], value, rtol=1e-4, atol=1e-6, msg=key)
+    # Validation is split across the two processes (one image each) and merged.
+    for key, value in single_state["metrics"].items():
+        assert abs(ddp_state["metrics"][key] - value) <= 1e-4 * max(1.0, abs(value)), key
+    # Rank 0 alone logs: one record per step.
+    records = [
+        json.loads(line) for line in (tmp_path / "ddp" / "log.jsonl").read_text().splitlines()
+    ]
+    assert [r["step"] for r in records if r["kind"] == "train"] == [1, 2, 3]
