@@ -47,17 +47,33 @@ math_number_all = False
 
 # The docstring examples that autodoc pulls in are run too. They are written to run in their own
 # module's namespace (as ``pytest --doctest-modules`` runs them), so the public names of the
-# documented modules are made available here.
-doctest_global_setup = """
-import torch
-from focused_loss import *
-from focused_loss.metrics import *
-from focused_stereo.models import *
-from focused_stereo.models.correlation import *
-from focused_stereo.flying_shapes import *
-from focused_stereo.ensemble import *
-torch.manual_seed(0)
-"""
+# modules documented in api/ are imported for them. focused_loss.priors and .variance are left out:
+# both define available/get/resolve, which their examples call qualified (priors.available()).
+DOCTEST_NAMESPACES = [
+    "focused_loss",
+    "focused_loss.functional",
+    "focused_loss.multiscale",
+    "focused_loss.metrics",
+    "focused_stereo.models",
+    "focused_stereo.models.correlation",
+    "focused_stereo.datasets",
+    "focused_stereo.flying_shapes",
+    "focused_stereo.io",
+    "focused_stereo.transforms",
+    "focused_stereo.config",
+    "focused_stereo.train",
+    "focused_stereo.checkpoint",
+    "focused_stereo.evaluate",
+    "focused_stereo.metrics",
+    "focused_stereo.predict",
+    "focused_stereo.ensemble",
+    "focused_stereo.distributed",
+    "focused_stereo.errors",
+]
+doctest_global_setup = "\n".join(
+    ["import torch", *(f"from {name} import *" for name in DOCTEST_NAMESPACES),
+     "torch.manual_seed(0)"]
+)
 
 
 def _draw_figures(app):
