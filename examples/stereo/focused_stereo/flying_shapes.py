@@ -19,8 +19,9 @@ and checkers, sensor noise, and a photometric difference (gain, bias, gamma) of 
   i.e. another surface lies in front of the match, or the match ``x - d`` falls outside the
   interpolable range ``[0, W - 1]``;
 * ``"out_of_frame"`` ``[1, H, W]`` bool: the second kind alone (a subset of ``"occluded"``);
-* ``"textureless"`` ``[1, H, W]`` bool: pixels whose noise-free left image has a local standard
-  deviation (7x7 window, mean over RGB) below 0.01, i.e. nothing to match on.
+* ``"textureless"`` ``[1, H, W]`` bool: pixels where the noise-free left image varies by less
+  than 0.01 (RMS distance of the RGB colours in the 7x7 window from their mean), i.e. there is
+  nothing to match on: flat objects, smooth gradients, the flat parts of coarse noise.
 
 Every left pixel has ground truth, so ``valid`` is all True.
 """
@@ -76,7 +77,8 @@ class Difficulty:
         object_radius: (min, max) object radius as a fraction of ``min(H, W)``.
         slant: largest disparity gradient of a plane, as a fraction of ``max_disparity / W``
             per pixel (0 gives fronto-parallel planes).
-        noise_std: standard deviation of the Gaussian sensor noise added to each view.
+        noise_std: standard deviation of the sensor noise added to each view (independent,
+            zero-mean, uniform: as cheap as possible to draw).
         photometric: magnitude of the right view's gain / bias / gamma difference.
         textureless: probability that a foreground object has a flat colour.
         repetitive: probability that a layer carries a fine periodic pattern.
@@ -352,13 +354,15 @@ def visible_surface(
     label = np.zeros(x_view.shape, dtype=np.int16)
     for index, layer in enumerate(scene.layers[1:], start=1):
         x0, x1, y0, y1 = layer.shape.bounds()
-        corners = layer.plane(np.array([x0, x0, x1, x1]), np.array([y0, y1, y0, y1]))
         r0, r1 = np.searchsorted(rows, y0, "left"), np.searchsorted(rows, y1, "right")
         if r0 >= r1:
             continue
         if grid:
             columns = x_view[0]
-            lo, hi = x0 - shift * corners.max(), x1 - shift * corners.min()
+            plane = layer.plane  # an affine disparity is extreme at the corners of the box
+            low_d = plane.a + min(plane.b * x0, plane.b * x1) + min(plane.c * y0, plane.c * y1)
+            high_d = plane.a + max(plane.b * x0, plane.b * x1) + max(plane.c * y0, plane.c * y1)
+            lo, hi = x0 - shift * high_d, x1 - shift * low_d
             c0, c1 = np.searchsorted(columns, lo, "left"), np.searchsorted(columns, hi, "right")
             if c0 >= c1:
                 continue
