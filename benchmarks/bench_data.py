@@ -1,0 +1,149 @@
+"""FlyingShapes generation speed on one core, against two rates it must keep up with.
+
+Prints pairs/s (wall clock and process CPU time) for:
+
+* FlyingShapes at 256x512 for each difficulty preset, and at the CPU demo's 64x128 setting;
+* the baseline of reading one pair of the same size in the FlyingThings3D format from disk
+  (two PNGs + one PFM), i.e. what a real-data loader costs;
+* the demo's consumer: one training step (forward + backward + Adam) of the small DispFullNet
+  on a batch of 8 at 64x128, expressed in pairs/s.
+
+Usage: python benchmarks/bench_data.py [--pairs 40] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import subprocess
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+from focused_stereo import transforms as T
+from focused_stereo.datasets import FlyingThings3D
+from focused_stereo.flying_shapes import FlyingShapes, available_difficulties
+from focused_stereo.io import write_pfm
+from PIL import Image
+
+
+def cpu_model() -> str:
+    try:
+        lines = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return platform.processor() or "unknown CPU"
+    names = [line.split(":", 1)[1].strip() for line in lines.splitlines() if "Model name" in line]
+    return names[0] if names else "unknown CPU"
+
+
+def rate(work: Callable[[int], None], count: int, repeats: int) -> tuple[float, float]:
+    """Best-of-``repeats`` (wall, cpu) items per second of ``work(i)`` for i in range(count)."""
+    work(0)  # warm-up: imports, allocator
+    best_wall = best_cpu = float("inf")
+    for _ in range(repeats):
+        wall, cpu = time.perf_counter(), time.process_time()
+        for i in range(count):
+            work(i)
+        best_wall = min(best_wall, time.perf_counter() - wall)
+        best_cpu = min(best_cpu, time.process_time() - cpu)
+    return count / best_wall, count / best_cpu
+
+
+def fake_flyingthings(root: Path, size: tuple[int, int], frames: int) -> FlyingThings3D:
+    rng = np.random.default_rng(0)
+    height, width = size
+    for frame in range(frames):
+        name = f"{frame + 6:04d}"
+        for side in ("left", "right"):
+            folder = root / "frames_cleanpass/TRAIN/A/0000" / side
+            folder.mkdir(parents=True, exist_ok=True)
+            pixels = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
+            Image.fromarray(pixels).save(folder / f"{name}.png")
+        gt = root / "disparity/TRAIN/A/0000/left"
+        gt.mkdir(parents=True, exist_ok=True)
+        write_pfm(gt / f"{name}.pfm", rng.uniform(0, 64, (height, width)).astype(np.float32))
+    return FlyingThings3D(root)
+
+
+def training_rate(repeats: int) -> tuple[float, float] | None:
+    """Pairs/s of the demo's training step (None when the model package is unavailable)."""
+    try:
+        from focused_stereo.models import DispFullNet
+    except ImportError:
+        return None
+    torch.manual_seed(0)
+    model = DispFullNet(width=0.125, confidence=True, max_displacement=8).train()
+    optimiser = torch.optim.Adam(model.parameters(), lr=1e-3)
+    left, right = torch.rand(8, 3, 64, 128), torch.rand(8, 3, 64, 128)
+
+    def step(_: int) -> None:
+        out = model(left, right)
+        # the loss itself is negligible next to the network; any scalar of all outputs will do
+        loss = sum(d.abs().mean() for d in out.disparities) + sum(c.mean() for c in out.logits)
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+
+    wall, cpu = rate(step, 5, repeats)
+    return wall * 8, cpu * 8
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--pairs", type=int, default=40, help="pairs per timed run")
+    parser.add_argument("--repeats", type=int, default=3, help="timed runs; the best is kept")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    print(
+        f"machine: {cpu_model()}, {torch.get_num_threads()} torch thread, "
+        f"torch {torch.__version__}, numpy {np.__version__}, python {platform.python_version()}"
+    )
+    print(f"{'what':52s} {'pairs/s wall':>12s} {'pairs/s cpu':>12s}")
+
+    def report(what: str, rates: tuple[float, float]) -> None:
+        print(f"{what:52s} {rates[0]:12.1f} {rates[1]:12.1f}")
+
+    size = (256, 512)
+    shapes = {}
+    for difficulty in available_difficulties():
+        data = FlyingShapes(
+            "train", length=args.pairs, size=size, max_disparity=64, difficulty=difficulty
+        )
+        shapes[difficulty] = rate(data.__getitem__, args.pairs, args.repeats)
+        report(f"FlyingShapes 256x512 {difficulty}", shapes[difficulty])
+    augmented = FlyingShapes(
+        "train",
+        length=args.pairs,
+        size=size,
+        max_disparity=64,
+        transform=T.Compose([T.RandomCrop((192, 448)), T.PhotometricAugment()]),
+    )
+    report(
+        "FlyingShapes 256x512 medium + crop + photometric",
+        rate(augmented.__getitem__, args.pairs, args.repeats),
+    )
+    with tempfile.TemporaryDirectory() as folder:
+        disk = fake_flyingthings(Path(folder), size, frames=args.pairs)
+        loaded = rate(disk.__getitem__, args.pairs, args.repeats)
+    report("baseline: FlyingThings3D-format pair from disk 256x512", loaded)
+    print(f"ratio FlyingShapes medium / disk loading: {shapes['medium'][0] / loaded[0]:.2f} (wall)")
+
+    demo = FlyingShapes("train", length=args.pairs, size=(64, 128), max_disparity=16)
+    demo_rate = rate(demo.__getitem__, args.pairs, args.repeats)
+    report("FlyingShapes 64x128 medium (CPU demo setting)", demo_rate)
+    consumer = training_rate(args.repeats)
+    if consumer is None:
+        print("demo training step: focused_stereo.models not importable, skipped")
+    else:
+        report("consumer: demo DispFullNet train step, batch 8, 64x128", consumer)
+        print(
+            f"ratio generation / training at the demo setting: "
+            f"{demo_rate[0] / consumer[0]:.1f} (wall)"
+        )
+
+
+if __name__ == "__main__":
+    main()
