@@ -228,7 +228,8 @@ def build_dataset(cfg: TrainConfig, role: str) -> Dataset[StereoSample]:
 
     Raises:
         ConfigError: unknown dataset name or role.
-        DatasetError: a dataset that needs ``data.root`` without one.
+        DatasetError: a dataset that needs ``data.root`` without one, a bad split or parameter,
+            or files that do not pair up (the dataset's message, on one line).
         FileNotFoundError: a root without the dataset's layout (the message shows it).
     """
     data = cfg.data
@@ -239,7 +240,7 @@ def build_dataset(cfg: TrainConfig, role: str) -> Dataset[StereoSample]:
             steps.append(T.RandomCrop(data.crop))
         if data.photometric:
             steps.append(T.PhotometricAugment())
-        dataset = factory(data, data.train_split, _transform(steps), cfg.train.seed, False)
+        dataset = _make(factory, data, data.train_split, _transform(steps), cfg.train.seed, False)
         if data.holdout:
             _check_holdout(dataset, data)
             return _EpochSubset(dataset, range(len(dataset) - data.holdout))
@@ -247,16 +248,31 @@ def build_dataset(cfg: TrainConfig, role: str) -> Dataset[StereoSample]:
     if role == "val":
         transform = _transform([T.Resize(data.val_resize)] if data.val_resize else [])
         if data.holdout:
-            dataset = factory(data, data.train_split, transform, cfg.train.seed, False)
+            dataset = _make(factory, data, data.train_split, transform, cfg.train.seed, False)
             _check_holdout(dataset, data)
             indices = range(len(dataset) - data.holdout, len(dataset))
         else:
-            dataset = factory(data, data.val_split, transform, cfg.train.seed, True)
+            dataset = _make(factory, data, data.val_split, transform, cfg.train.seed, True)
             indices = range(len(dataset))
         if data.val_limit is not None:
             indices = indices[: data.val_limit]
         return _EpochSubset(dataset, indices)
     raise ConfigError(f"unknown dataset role '{role}'; available: train, val")
+
+
+def _make(
+    factory: DatasetFactory,
+    data: DataConfig,
+    split: str,
+    transform: T.Transform | None,
+    seed: int,
+    validation: bool,
+) -> StereoDataset:
+    try:
+        return factory(data, split, transform, seed, validation)
+    except ValueError as error:  # a bad argument (split, size...) or inconsistent files
+        message = "; ".join(line.strip() for line in str(error).splitlines() if line.strip())
+        raise DatasetError(f"dataset '{data.dataset}' (split '{split}'): {message}") from None
 
 
 def _check_holdout(dataset: Dataset, data: DataConfig) -> None:

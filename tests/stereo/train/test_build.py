@@ -1,0 +1,119 @@
+"""Registries: names resolve or fail listing the known ones; datasets follow the config."""
+
+import pytest
+import torch
+from focused_stereo.build import (
+    available_datasets,
+    available_losses,
+    available_models,
+    available_priors,
+    build_dataset,
+    build_loss,
+    build_model,
+    uses_confidence,
+)
+from focused_stereo.errors import ConfigError, DatasetError
+
+from focused_loss import FocusedL1, FocusedL2, MaskedL1, MultiScaleLoss
+
+
+def test_registries_list_their_names():
+    assert available_models() == ["dispfullnet"]
+    assert available_losses() == ["focused-l1", "focused-l2", "l1"]
+    assert available_priors() == ["beta", "power", "uniform"]
+    assert available_datasets() == ["flying-shapes", "flyingthings3d", "kitti2015"]
+
+
+@pytest.mark.parametrize(
+    ("override", "key", "build"),
+    [
+        ("loss.name=huber", "loss.name", build_loss),
+        ("loss.prior=gauss", "loss.prior", build_loss),
+        ("model.name=raft", "model.name", build_model),
+        ("data.dataset=sintel", "data.dataset", lambda cfg: build_dataset(cfg, "train")),
+        ("data.difficulty=brutal", "data.difficulty", lambda cfg: build_dataset(cfg, "train")),
+    ],
+)
+def test_unknown_names_list_the_available_ones(tiny_config, override, key, build):
+    with pytest.raises(ConfigError, match=key) as info:
+        build(tiny_config(override))
+    assert "\n" not in str(info.value)
+
+
+def test_losses_and_confidence_heads(tiny_config):
+    for name, inner, confidence in [
+        ("l1", MaskedL1, False),
+        ("focused-l1", FocusedL1, True),
+        ("focused-l2", FocusedL2, True),
+    ]:
+        cfg = tiny_config(f"loss.name={name}", "loss.prior=beta", "loss.alpha=3.0")
+        loss = build_loss(cfg)
+        assert isinstance(loss, MultiScaleLoss) and isinstance(loss.loss, inner)
+        assert loss.weights == tuple(cfg.loss.weight_schedule[0][1])
+        assert uses_confidence(cfg) is confidence
+        assert build_model(cfg).confidence is confidence
+
+
+def test_focused_loss_gets_the_configured_parameters(tiny_config):
+    loss = build_loss(tiny_config("loss.gamma=2.0", "loss.k=2.0", "loss.a=3.0")).loss
+    assert (loss.prior.gamma, loss.variance.k, loss.variance.a) == (2.0, 2.0, 3.0)
+
+
+def test_weight_count_must_match_the_model(tiny_config):
+    with pytest.raises(ConfigError, match="needs 7 weights"):
+        build_loss(tiny_config("loss.weight_schedule=[[0, [1.0, 0.5]]]"))
+
+
+def test_model_initialisation_follows_the_generator(tiny_config):
+    cfg = tiny_config()
+    a = build_model(cfg, generator=torch.Generator().manual_seed(3)).state_dict()
+    b = build_model(cfg, generator=torch.Generator().manual_seed(3)).state_dict()
+    c = build_model(cfg, generator=torch.Generator().manual_seed(4)).state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not torch.equal(a["conv1.0.weight"], c["conv1.0.weight"])
+
+
+def test_train_crop_and_validation_resize(tiny_config):
+    cfg = tiny_config("data.crop=[32, 48]", "data.val_resize=[48, 80]", "data.photometric=true")
+    train_set, val_set = build_dataset(cfg, "train"), build_dataset(cfg, "val")
+    assert len(train_set) == 16 and len(val_set) == 2
+    assert train_set[0].left.shape == (3, 32, 48)
+    assert val_set[0].disparity.shape == (1, 48, 80)
+    first = train_set[5].left
+    assert torch.equal(first, train_set[5].left)  # same epoch, same augmentation
+    train_set.set_epoch(1)
+    assert not torch.equal(first, train_set[5].left)  # next epoch, new crop / colours
+
+
+def test_holdout_and_val_limit(tiny_config):
+    cfg = tiny_config("data.holdout=4")
+    train_set, val_set = build_dataset(cfg, "train"), build_dataset(cfg, "val")
+    assert len(train_set) == 12 and list(val_set.indices) == [12, 13, 14, 15]
+    assert val_set.dataset.split == "train"  # held out of the training split
+    assert len(build_dataset(tiny_config("data.holdout=4", "data.val_limit=3"), "val")) == 3
+    with pytest.raises(ConfigError, match="data.holdout"):
+        build_dataset(tiny_config("data.holdout=16"), "train")
+
+
+@pytest.mark.parametrize(
+    ("name", "split"), [("flyingthings3d", "train"), ("kitti2015", "training")]
+)
+def test_real_datasets_need_a_root_with_their_layout(tiny_config, tmp_path, name, split):
+    cfg = tiny_config(f"data.dataset={name}", f"data.train_split={split}")
+    with pytest.raises(DatasetError, match=f"dataset '{name}' needs a folder: set data.root"):
+        build_dataset(cfg, "train")
+    with pytest.raises(FileNotFoundError, match="Expected layout"):
+        build_dataset(
+            tiny_config(
+                f"data.dataset={name}", f"data.train_split={split}", f"data.root={tmp_path}"
+            ),
+            "train",
+        )
+
+
+def test_bad_split_is_a_one_line_dataset_error(tiny_config):
+    with pytest.raises(
+        DatasetError, match="dataset 'flying-shapes' \\(split 'val'\\): split must"
+    ) as info:
+        build_dataset(tiny_config("data.train_split=val"), "train")
+    assert "\n" not in str(info.value)
