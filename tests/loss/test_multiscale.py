@@ -1,0 +1,144 @@
+"""MultiScaleLoss and valid-only target downsampling."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from focused_loss import FocusedL1, MaskedL1, MultiScaleLoss
+from focused_loss.multiscale import downsample_target
+
+
+def _sparse_target(shape=(2, 1, 8, 12), seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    target = 10 * torch.rand(shape, generator=gen) + 1
+    mask = torch.rand(shape, generator=gen) > 0.4
+    target[torch.rand(shape, generator=gen) > 0.8] = float("nan")
+    target[..., 0, 0] = float("inf")
+    return target, mask
+
+
+def _manual_block_average(target, mask, fh, fw):
+    """Loop-by-loop masked average over exact fh x fw blocks."""
+    b, c, h, w = target.shape
+    out = torch.zeros(b, c, h // fh, w // fw)
+    any_valid = torch.zeros(b, c, h // fh, w // fw, dtype=torch.bool)
+    for i in range(h // fh):
+        for j in range(w // fw):
+            t = target[..., i * fh:(i + 1) * fh, j * fw:(j + 1) * fw]
+            m = mask[..., i * fh:(i + 1) * fh, j * fw:(j + 1) * fw] & torch.isfinite(t)
+            count = m.sum(dim=(-2, -1))
+            total = torch.where(m, t, 0.0).sum(dim=(-2, -1))
+            out[..., i, j] = torch.where(count > 0, total / count.clamp_min(1), 0.0)
+            any_valid[..., i, j] = count > 0
+    return out, any_valid
+
+
+def test_exact_divisor_downsampling_is_masked_block_average():
+    target, mask = _sparse_target()
+    coarse, valid = downsample_target(target, mask, (4, 3))
+    want, want_valid = _manual_block_average(target, mask, 2, 4)
+    assert torch.equal(valid, want_valid)
+    torch.testing.assert_close(coarse, want)
+    assert torch.isfinite(coarse).all()
+
+
+@settings(max_examples=25)
+@given(st.integers(0, 10_000), st.integers(1, 9), st.integers(1, 13))
+def test_invalid_pixels_never_leak(seed, h, w):
+    target, mask = _sparse_target(shape=(1, 2, 9, 13), seed=seed)
+    coarse, valid = downsample_target(target, mask, (h, w))
+    assert coarse.shape == (1, 2, h, w) and valid.shape == (1, 2, h, w)
+    assert torch.isfinite(coarse).all()
+    # Changing the values behind invalid pixels must not change any coarse value.
+    usable = mask & torch.isfinite(target)
+    other = torch.where(torch.isfinite(target), target, -float("inf"))
+    other = torch.where(usable | ~torch.isfinite(target), other, torch.full_like(target, 1e6))
+    coarse_other, valid_other = downsample_target(other, mask, (h, w))
+    assert torch.equal(valid, valid_other)
+    torch.testing.assert_close(coarse, coarse_other)
+    # A coarse value is an average of valid fine values, so it lies within their range.
+    fine = target[usable]
+    assert torch.all(coarse[valid] >= fine.min() - 1e-4)
+    assert torch.all(coarse[valid] <= fine.max() + 1e-4)
+    assert torch.all(coarse[~valid] == 0)
+
+
+def test_non_divisor_size_uses_adaptive_cells():
+    target = torch.arange(10.0).view(1, 1, 1, 10)
+    coarse, valid = downsample_target(target, None, (1, 3))
+    # adaptive cells over 10 columns into 3: [0, 4), [3, 7), [6, 10)
+    torch.testing.assert_close(coarse.view(-1), torch.tensor([1.5, 4.5, 7.5]))
+    assert valid.all()
+
+
+def test_divide_by_scale_settings():
+    target = torch.full((1, 1, 8, 8), 16.0)
+    kept, _ = downsample_target(target, None, (2, 2))
+    divided, _ = downsample_target(target, None, (2, 2), divide_by_scale=True)
+    assert torch.all(kept == 16.0)
+    assert torch.all(divided == 4.0)
+    full, _ = downsample_target(target, None, (8, 8), divide_by_scale=True)
+    assert torch.all(full == 16.0)
+
+
+def test_float_weights_give_weighted_average_and_max_weight():
+    target = torch.tensor([[[[1.0, 3.0]]]])
+    weights = torch.tensor([[[[1.0, 3.0]]]])
+    coarse, weight = downsample_target(target, weights, (1, 1))
+    torch.testing.assert_close(coarse.view(()), torch.tensor(2.5))
+    torch.testing.assert_close(weight.view(()), torch.tensor(3.0))
+
+
+@pytest.mark.parametrize("divide_by_scale", [False, True])
+def test_multiscale_is_weighted_sum_of_per_scale_losses(divide_by_scale):
+    target, mask = _sparse_target(shape=(2, 1, 16, 24))
+    gen = torch.Generator().manual_seed(1)
+    sizes = [(16, 24), (8, 12), (4, 6), (3, 5)]
+    preds = [(10 * torch.rand(2, 1, h, w, generator=gen)).requires_grad_(True) for h, w in sizes]
+    logits = [torch.randn(2, 1, h, w, generator=gen).requires_grad_(True) for h, w in sizes]
+    weights = [0.32, 0.16, 0.08, 0.04]
+    base = FocusedL1()
+    ms = MultiScaleLoss(base, weights, divide_by_scale=divide_by_scale)
+    loss = ms(preds, target, logits=logits, mask=mask)
+    want = 0
+    for wgt, p, lg in zip(weights, preds, logits, strict=True):
+        t, m = downsample_target(target, mask, p.shape[-2:], divide_by_scale=divide_by_scale)
+        want = want + wgt * base(p, t, logits=lg, mask=m)
+    torch.testing.assert_close(loss, want)
+    grads = torch.autograd.grad(loss, preds + logits)
+    assert all(torch.isfinite(g).all() and g.abs().sum() > 0 for g in grads)
+    if divide_by_scale:  # coarse targets shrink by the width ratio, so the loss differs
+        kept = MultiScaleLoss(base, weights)(preds, target, logits=logits, mask=mask)
+        assert not torch.allclose(kept, loss)
+
+
+def test_weights_are_settable_and_checked():
+    target, mask = _sparse_target(shape=(1, 1, 8, 8))
+    preds = [torch.zeros(1, 1, 8, 8), torch.zeros(1, 1, 4, 4)]
+    ms = MultiScaleLoss(MaskedL1(), [1.0, 0.0])
+    only_fine = ms(preds, target, mask=mask)
+    ms.weights = [0.0, 1.0]
+    only_coarse = ms(preds, target, mask=mask)
+    torch.testing.assert_close(only_fine, MaskedL1()(preds[0], target, mask=mask))
+    t, m = downsample_target(target, mask, (4, 4))
+    torch.testing.assert_close(only_coarse, MaskedL1()(preds[1], t, mask=m))
+    assert ms.weights == (0.0, 1.0)
+    with pytest.raises(ValueError, match="2 entries"):
+        ms.weights = [1.0]
+    with pytest.raises(ValueError, match="non-negative"):
+        ms.weights = [1.0, -1.0]
+    with pytest.raises(ValueError, match="preds has 1 scales"):
+        ms(preds[:1], target, mask=mask)
+    with pytest.raises(ValueError, match="logits has 1 scales"):
+        MultiScaleLoss(FocusedL1(), [1.0, 1.0])(preds, target, logits=preds[:1], mask=mask)
+
+
+def test_masked_l1_baseline_never_sees_invalid_pixels():
+    target, mask = _sparse_target(shape=(1, 1, 16, 16))
+    preds = [torch.zeros(1, 1, s, s, requires_grad=True) for s in (16, 8, 4, 2, 1)]
+    loss = MultiScaleLoss(MaskedL1(), [1.0] * 5)(preds, target, mask=mask)
+    assert torch.isfinite(loss)
+    assert all(torch.isfinite(g).all() for g in torch.autograd.grad(loss, preds))
