@@ -25,6 +25,7 @@ __all__ = [
     "PhotometricAugment",
     "RandomCrop",
     "Resize",
+    "Transform",
     "pad_to_multiple",
     "unpad",
 ]
