@@ -228,3 +228,26 @@ def test_new_dataset_is_a_few_lines(tmp_path):
         write_pfm(tmp_path / f"{name}.pfm", np.full((2, 3), np.inf, np.float32))
     sample = Folder(tmp_path)[1]
     assert sample.meta["name"] == "b" and not sample.valid.any()
+
+
+def test_middlebury_missing_root_prints_tree(tmp_path):
+    with pytest.raises(FileNotFoundError, match="does not exist") as info:
+        Middlebury2014(tmp_path / "MiddEval3")
+    assert "im0.png  im1.png  disp0.pfm" in str(info.value)
+
+
+def test_kitti_obj_map_size_mismatch_names_file(trees):
+    root = trees.kitti(count=1)
+    Image.fromarray(np.zeros((4, 12), np.uint8)).save(root / "training/obj_map/000000_10.png")
+    with pytest.raises(ValueError, match=r"obj_map/000000_10.png: 4x12"):
+        KITTI2015(root)[0]
+
+
+def test_workers_reproduce_the_single_process_samples(trees):
+    root = trees.flyingthings()
+    data = FlyingThings3D(root, transform=T.Compose([T.RandomCrop((4, 6)), T.PhotometricAugment()]))
+    data.set_epoch(3)
+    alone = [data[i].left for i in range(4)]
+    loader = DataLoader(data, batch_size=1, num_workers=2, shuffle=False)
+    for expected, batch in zip(alone, loader, strict=True):
+        assert torch.equal(batch.left[0], expected)
