@@ -177,8 +177,9 @@ class RunConfig:
         val_batch_size: validation batch size.
         ckpt_every: steps between checkpoints (0: only at the end).
         keep_checkpoints: numbered ``step_XXXXXXX.pt`` snapshots kept besides ``last.pt``.
-        init_from: checkpoint whose model weights initialise training (fine-tuning);
-            ``None``: random initialisation.
+        init_from: checkpoint whose model weights initialise training (fine-tuning; a baseline
+            checkpoint may start a confidence model, whose heads then start untrained);
+            ``None``: random initialisation. Ignored when resuming.
     """
 
     batch_size: int = 8

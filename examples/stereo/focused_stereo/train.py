@@ -117,16 +117,20 @@ class _Log:
     """Rank 0's JSONL log (and TensorBoard writer when the package is installed)."""
 
     def __init__(self, run_dir: Path, enabled: bool) -> None:
+        self.run_dir = run_dir
         self.path = run_dir / "log.jsonl"
         self.enabled = enabled
         self.tensorboard = None
-        if enabled:
-            try:
-                from torch.utils.tensorboard import SummaryWriter
-            except ImportError:  # TensorBoard is optional
-                SummaryWriter = None
-            if SummaryWriter is not None:
-                self.tensorboard = SummaryWriter(str(run_dir / "tensorboard"))
+
+    def open_tensorboard(self) -> None:
+        """Start the TensorBoard writer (after the run folder passed its checks)."""
+        if not self.enabled:
+            return
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:  # TensorBoard is optional
+            return
+        self.tensorboard = SummaryWriter(str(self.run_dir / "tensorboard"))
 
     def truncate_after(self, step: int) -> None:
         """Drop records of steps after ``step`` (work a resumed run redoes)."""
@@ -277,6 +281,7 @@ class _Trainer:
                 self.run_dir.mkdir(parents=True, exist_ok=True)
                 save_config(cfg, self.run_dir / "config.yaml")
                 self.log.path.write_text("")
+        self.log.open_tensorboard()
         if ctx.distributed:
             device_ids = [ctx.device.index] if ctx.device.type == "cuda" else None
             self.model = DistributedDataParallel(self.model, device_ids=device_ids)
@@ -284,7 +289,8 @@ class _Trainer:
 
     def _resume(self) -> None:
         cfg = self.cfg
-        state = read_checkpoint(self.last, map_location=self.ctx.device)
+        # On the CPU: RNG states must stay there; weights and moments are copied to the device.
+        state = read_checkpoint(self.last, map_location="cpu")
         saved: TrainConfig = state["config"]
         differences = config_differences(saved, cfg, _RESUME_SECTIONS)
         for key, old, new in (
@@ -427,8 +433,12 @@ class _Trainer:
             "bad5": pooled["bad5"],
         }
         if confidence is not None:
+            cpu_state = {
+                k: v.cpu() if isinstance(v, torch.Tensor) else v
+                for k, v in confidence.state_dict().items()
+            }
             summary = _merge(
-                all_gather_objects(confidence.state_dict(), ctx),
+                all_gather_objects(cpu_state, ctx),
                 lambda: ConfidenceEvaluator(threshold=1.0),
             ).compute()
             metrics.update(

@@ -216,3 +216,17 @@ def test_per_process_losses_average_to_the_global_mean(tiny_config):
         gradients.append(torch.autograd.grad(loss, [*preds, *logits]))
     for rank0, rank1, expected in zip(*gradients, reference, strict=True):
         torch.testing.assert_close((rank0 + rank1) / 2, expected, rtol=1e-5, atol=1e-8)
+
+
+def test_channels_last_and_progress_bar_and_amp_request_on_cpu(
+    straight_run, tiny_config, tmp_path, capsys
+):
+    _, reference = straight_run
+    cfg = tiny_config("data.length=6", "train.channels_last=true", "train.amp=true")
+    with pytest.warns(UserWarning, match="train.amp applies to CUDA only"):
+        result = train(cfg, tmp_path, progress=True)
+    assert "train" in capsys.readouterr().err  # the bar
+    # Same computation in another memory layout: equal up to summation order.
+    a, b = read_checkpoint(result.checkpoint), read_checkpoint(reference.checkpoint)
+    for key, value in b["model"].items():
+        torch.testing.assert_close(a["model"][key], value, rtol=1e-3, atol=1e-5, msg=key)
