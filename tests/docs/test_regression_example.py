@@ -10,9 +10,9 @@ import torch
 EXAMPLE = (Path(__file__).resolve().parents[2] / "examples" / "regression"
            / "heteroscedastic_regression.py")
 
-# Measured in quick mode on seed 0: AUSE / AUSE_random = 0.35 (paper's map) and 0.23 (exponential
-# map). The margins leave room for other seeds and platforms while still failing for a confidence
-# that carries little information (a random one gives a ratio near 1).
+# Measured in quick mode, seeds 0, 1, 2: AUSE / AUSE_random = 0.34-0.37 with the paper's map and
+# 0.22-0.23 with the exponential one. The margin leaves room for other platforms while still
+# failing for a confidence that carries little information (a random one gives a ratio near 1).
 MAX_AUSE_RATIO = 0.6
 
 
