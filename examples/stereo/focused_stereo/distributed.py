@@ -15,6 +15,8 @@ from typing import Any
 import torch
 import torch.distributed as dist
 
+from focused_stereo.errors import ConfigError
+
 __all__ = [
     "DistContext",
     "all_gather_objects",
@@ -65,11 +67,16 @@ def init_distributed(device: str) -> DistContext:
 
     Args:
         device: the configured device (``"auto"``, ``"cpu"``, ``"cuda"``, ``"cuda:N"``).
+
+    Raises:
+        ConfigError: a CUDA device on a machine without one.
     """
     world_size = _env_int("WORLD_SIZE", 1)
     rank = _env_int("RANK", 0)
     local_rank = _env_int("LOCAL_RANK", 0)
     resolved = resolve_device(device, local_rank)
+    if resolved.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"train.device is '{device}' but this machine has no usable CUDA GPU")
     owns_group = world_size > 1 and not dist.is_initialized()
     if owns_group:
         if resolved.type == "cuda":

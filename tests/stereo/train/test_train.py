@@ -11,7 +11,7 @@ import torch
 from focused_stereo.build import build_loss
 from focused_stereo.checkpoint import load_model, read_checkpoint
 from focused_stereo.config import load_config, save_config
-from focused_stereo.errors import CheckpointError, TrainingError, UserError
+from focused_stereo.errors import CheckpointError, ConfigError, TrainingError, UserError
 from focused_stereo.models import Prediction
 from focused_stereo.train import rank_weights, train, weights_at
 
@@ -230,3 +230,10 @@ def test_channels_last_and_progress_bar_and_amp_request_on_cpu(
     a, b = read_checkpoint(result.checkpoint), read_checkpoint(reference.checkpoint)
     for key, value in b["model"].items():
         torch.testing.assert_close(a["model"][key], value, rtol=1e-3, atol=1e-5, msg=key)
+
+
+def test_cuda_device_without_a_gpu_is_a_config_error(tiny_config, tmp_path, monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(ConfigError, match="train.device is 'cuda' but this machine has no"):
+        train(tiny_config("train.device=cuda"), tmp_path, progress=False)
+    assert not any(tmp_path.iterdir())
