@@ -18,8 +18,10 @@ import torch  # noqa: E402
 from focused_loss import FocusedL1, LinearVariance, PowerPrior, optimal_confidence  # noqa: E402
 
 LOSS_FIGURE = "loss_vs_confidence.png"
+OPTIMUM_FIGURE = "optimal_confidence.png"
 ERRORS = (0.1, 10.0)  # the paper's small and large absolute error
 GAMMAS = (0.0, 1.0)
+ABLATION_GAMMAS = (0.0, 0.5, 1.0, 2.0, 5.0)  # the paper's Table 1
 COLOURS = {0.1: "tab:blue", 10.0: "tab:red"}
 
 
@@ -64,13 +66,40 @@ def loss_figure(path):
     plt.close(fig)
 
 
+def optimum_curves(gammas=ABLATION_GAMMAS, *, k=4.0, a=5.0, max_error=12.0, num=481):
+    """Optimal confidence against absolute error, one curve per gamma: ``(errors, {gamma: c*})``."""
+    variance = LinearVariance(k=k, a=a)
+    errors = torch.linspace(0.0, max_error, num, dtype=torch.float64)
+    curves = {g: optimal_confidence(errors, variance=variance, prior=PowerPrior(gamma=g))
+              for g in gammas}
+    return errors, curves
+
+
+def optimum_figure(path):
+    """What a converged confidence head outputs for a pixel with a given error."""
+    errors, curves = optimum_curves()
+    fig, ax = plt.subplots(figsize=(7.0, 3.6))
+    for gamma, c_star in curves.items():
+        ax.plot(errors.numpy(), c_star.numpy(), label=f"gamma = {gamma:g}")
+    ax.set_xlabel("absolute error |y - f|")
+    ax.set_ylabel("optimal confidence c*")
+    ax.set_title("c*(e) for b(c) = 5 - 4c")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="center left", bbox_to_anchor=(1.02, 0.5))  # outside: no curve hidden
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(out_dir):
     """Write every figure into ``out_dir`` and return their paths."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / LOSS_FIGURE
-    loss_figure(path)
-    return [path]
+    loss_path, optimum_path = out_dir / LOSS_FIGURE, out_dir / OPTIMUM_FIGURE
+    loss_figure(loss_path)
+    optimum_figure(optimum_path)
+    return [loss_path, optimum_path]
 
 
 if __name__ == "__main__":

@@ -15,11 +15,13 @@ def load_script():
     return module
 
 
-def test_main_writes_png(tmp_path):
-    (path,) = load_script().main(tmp_path / "figures")
-    data = path.read_bytes()
-    assert data[:8] == b"\x89PNG\r\n\x1a\n"
-    assert len(data) > 10_000  # two panels with four curves, not an empty canvas
+def test_main_writes_pngs(tmp_path):
+    paths = load_script().main(tmp_path / "figures")
+    assert [p.name for p in paths] == ["loss_vs_confidence.png", "optimal_confidence.png"]
+    for path in paths:
+        data = path.read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n"
+        assert len(data) > 10_000  # curves drawn, not an empty canvas
 
 
 @pytest.mark.parametrize("gamma", [0.0, 1.0])
@@ -36,3 +38,17 @@ def test_paper_values():
     assert script.loss_curves(10.0, 1.0)[2] == pytest.approx(25 / 60, abs=1e-4)
     assert script.loss_curves(10.0, 0.0)[2] == 0.0
     assert script.loss_curves(0.1, 0.0)[2] == 1.0
+
+
+def test_optimum_curves_fall_with_error_and_rise_with_gamma():
+    errors, curves = load_script().optimum_curves()
+    gammas = sorted(curves)
+    for gamma in gammas:
+        c_star = curves[gamma]
+        assert bool((c_star.diff() <= 1e-6).all()), gamma  # a larger error never earns more
+        assert float(c_star[0]) == 1.0  # a perfect prediction deserves full confidence
+    for low, high in zip(gammas[:-1], gammas[1:], strict=True):
+        assert bool((curves[high] >= curves[low] - 1e-6).all()), (low, high)
+    # gamma = 0 is the clipped line (a - e) / k of the derivation
+    expected = ((5.0 - errors) / 4.0).clamp(0.0, 1.0)
+    assert bool(((curves[0.0] - expected).abs() <= 1e-6).all())
