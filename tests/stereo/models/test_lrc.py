@@ -101,5 +101,5 @@ def test_bad_arguments():
         def forward(self, left, right):
             return left
 
-    with pytest.raises(TypeError, match="disparity"):
+    with pytest.raises(TypeError, match="Prediction"):
         left_right_consistency(NoDisparity(), left, right)

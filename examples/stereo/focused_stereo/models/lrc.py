@@ -5,18 +5,19 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from focused_stereo.models.dispfullnet import Prediction
+
 __all__ = ["left_right_consistency", "right_view_disparity"]
 
 
 def _disparity(model: nn.Module, left: Tensor, right: Tensor) -> Tensor:
     prediction = model(left, right)
-    disparity = getattr(prediction, "disparity", None)
-    if not isinstance(disparity, Tensor):
+    if not isinstance(prediction, Prediction):
         raise TypeError(
-            "left_right_consistency needs a model whose eval-mode output has a `disparity` "
-            f"tensor [B, 1, H, W] (like Prediction), got {type(prediction).__name__}"
+            "left_right_consistency needs a model whose eval-mode output is a Prediction "
+            f"(disparity [B, 1, H, W], confidence), got {type(prediction).__name__}"
         )
-    return disparity
+    return prediction.disparity
 
 
 def right_view_disparity(model: nn.Module, left: Tensor, right: Tensor) -> Tensor:
@@ -47,8 +48,9 @@ def left_right_consistency(
     outside the right image has no evidence for its disparity and gets confidence 0.
 
     Args:
-        model: any stereo model whose eval-mode call ``model(left, right)`` returns an object with
-            a positive left-view ``disparity`` ``[B, 1, H, W]`` (e.g. :class:`DispFullNet`).
+        model: any stereo model whose eval-mode call ``model(left, right)`` returns a
+            :class:`Prediction` with a positive left-view ``disparity`` ``[B, 1, H, W]``
+            (e.g. :class:`DispFullNet`).
         left: left images ``[B, 3, H, W]``.
         right: right images ``[B, 3, H, W]``.
         tau: disparity difference (pixels) at which the confidence falls to ``1 / e``.
