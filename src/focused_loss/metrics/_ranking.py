@@ -5,25 +5,32 @@ image and a count ``n``, what is the sum of a per-pixel value over the ``n`` mos
 pixels? The answer depends on how ties in confidence are broken, which matters because saturated
 sigmoids produce large tie groups.
 
-The tie-aware conventions are answered by radix selection instead of a full sort. Confidences are
-mapped to integer keys whose order is the float order; a few passes of histograms over
-successive digit groups of the key locate, for every query, the exact tie group (pixels sharing
-one confidence value) that the ``n``-th pixel belongs to, together with the pixel count and value
-sum of everything ranked before it. Each pass is a ``bincount`` over the surviving pixels, so the
-cost is linear in the number of pixels, with no data-dependent Python loop.
+The tie-aware conventions are answered by radix selection instead of a full sort. A first
+histogram over coarse, monotone confidence buckets finds the bucket holding the ``n``-th pixel of
+every query; only the pixels of those buckets go on. Their confidences are mapped to integer keys
+whose order is the float order, and a few histograms over successive digit groups of the key
+narrow each query down to its exact tie group (the pixels sharing one confidence value), together
+with the pixel count and value sum of everything ranked before it. Each pass is a ``bincount``, so
+the cost is linear in the number of pixels, with no data-dependent Python loop.
 """
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
-# Digit widths of the radix passes, most significant first. 11 bits keep each histogram at 2048
-# bins per (image, query) slot, so memory stays small even for a batch of many images.
+# Digit widths of the radix passes over the exact keys, most significant first. 11 bits keep each
+# histogram at 2048 bins per (image, query) slot, so memory stays small for a batch of images.
 _DIGITS_32 = (11, 11, 10)
 _DIGITS_64 = (11, 11, 11, 11, 10, 10)
+# Coarse buckets: 16 leading key bits on each side of 0.5 (below: c, above: c - 1). Float keys
+# resolve magnitudes logarithmically, so this is fine near 0 and, through c - 1, near 1, where
+# sigmoid confidences crowd.
+_COARSE_BITS = 16
+_NUM_COARSE = 2 << _COARSE_BITS
 
 
 class TopSplit(NamedTuple):
@@ -40,27 +47,60 @@ class TopSplit(NamedTuple):
     group_value: Tensor
 
 
+def _as_ranked_float(confidence: Tensor) -> Tensor:
+    """float32 for float16 / bfloat16 / float32 (widened exactly), else float64; -0.0 is +0.0."""
+    if confidence.dtype in (torch.float16, torch.bfloat16, torch.float32):
+        return confidence.float() + 0.0
+    return confidence.double() + 0.0
+
+
+def _ordered_bits(x: Tensor) -> Tensor:
+    """Bits of float ``x`` that, read as unsigned, sort by *descending* value."""
+    bits = x.view(torch.int32 if x.dtype == torch.float32 else torch.int64)
+    # A non-negative float with its magnitude bits flipped sorts before every negative float
+    # (sign bit set), whose bits already grow with the magnitude.
+    return torch.where(bits < 0, bits, bits ^ torch.iinfo(bits.dtype).max)
+
+
 def descending_keys(confidence: Tensor) -> tuple[Tensor, tuple[int, ...]]:
     """Integer keys whose digits, read most significant first, sort by descending confidence.
 
-    Returns int32 keys with 32 bits of digits for float16 / bfloat16 / float32 input (widened
-    exactly) and int64 keys with 64 bits for anything else (ranked as float64). Equal floats get
-    equal keys (``-0.0`` is folded into ``+0.0``), distinct floats distinct keys. Digits are
-    extracted with ``(key >> shift) & mask``, i.e. the key's bits are read as unsigned.
+    int32 keys (32 digit bits) for float16 / bfloat16 / float32 input, int64 keys (64 bits) for
+    anything else (ranked as float64). Equal floats get equal keys (``-0.0`` is ``+0.0``),
+    distinct floats distinct keys. Digits are read with ``(key >> shift) & mask``.
     """
-    if confidence.dtype in (torch.float16, torch.bfloat16, torch.float32):
-        bits, digits = (confidence.float() + 0.0).view(torch.int32), _DIGITS_32
-    else:
-        bits, digits = (confidence.double() + 0.0).view(torch.int64), _DIGITS_64
-    magnitude = torch.iinfo(bits.dtype).max
-    # Read as unsigned: a non-negative float with its magnitude bits flipped sorts before every
-    # negative float (sign bit set), whose bits already grow with the magnitude.
-    return torch.where(bits < 0, bits, bits ^ magnitude), digits
+    x = _as_ranked_float(confidence)
+    return _ordered_bits(x), (_DIGITS_32 if x.dtype == torch.float32 else _DIGITS_64)
+
+
+def coarse_buckets(confidence: Tensor) -> Tensor:
+    """Bucket (int32) in ``[0, 2**17)`` per pixel, non-decreasing as the confidence decreases."""
+    shifted = _as_ranked_float(confidence)  # a fresh tensor: modified in place below
+    high = shifted >= 0.5
+    # c - 1 is exact on [0.5, 2] (Sterbenz) and monotone beyond, so the buckets stay ordered.
+    shifted -= high.to(shifted.dtype)
+    bits = shifted.view(torch.int32 if shifted.dtype == torch.float32 else torch.int64)
+    lead = bits >> (bits.element_size() * 8 - _COARSE_BITS)  # signed leading bits
+    # As in _ordered_bits: flip the magnitude bits of non-negative values, then read unsigned.
+    lead ^= (lead >> (_COARSE_BITS - 1)).bitwise_not_().bitwise_and_((1 << _COARSE_BITS - 1) - 1)
+    lead &= (1 << _COARSE_BITS) - 1
+    lead |= high.logical_not_().to(lead.dtype).mul_(1 << _COARSE_BITS)  # below 0.5: after
+    return lead.to(torch.int32)
+
+
+def _histogram(cell: Tensor, value: Tensor, num_slots: int, radix: int) -> tuple[Tensor, Tensor]:
+    size = num_slots * radix
+    if value.dtype == torch.bool:  # one integer histogram of (cell, value) pairs, both exact
+        pairs = cell * 2
+        pairs += value
+        pairs = torch.bincount(pairs, minlength=2 * size).view(num_slots, radix, 2)
+        return pairs.sum(2), pairs[..., 1].double()
+    counts = torch.bincount(cell, minlength=size).view(num_slots, radix)
+    return counts, torch.bincount(cell, weights=value, minlength=size).view(num_slots, radix)
 
 
 def split_at_ranks(
-    key: Tensor,
-    digits: tuple[int, ...],
+    confidence: Tensor,
     row: Tensor,
     value: Tensor,
     ranks: Tensor,
@@ -70,51 +110,75 @@ def split_at_ranks(
     """Locate rank ``ranks[q]`` (1-based, among pixels of row ``query_row[q]``) by radix select.
 
     Args:
-        key: [M] keys from :func:`descending_keys`.
-        digits: digit widths of ``key``, most significant first.
+        confidence: [M] floating confidences (higher ranks first).
         row: [M] integer image index of each pixel, in ``[0, num_rows)``.
         value: [M] summed over selected pixels: bool (counted exactly in integers) or float64.
         ranks: [Q] int64, ``1 <= ranks[q] <=`` number of pixels in row ``query_row[q]``.
         query_row: [Q] int64.
         num_rows: number of images.
     """
-    total_bits = sum(digits)
-    binary = value.dtype == torch.bool
-    slot = row.to(key.dtype)  # pixels compete only within their slot (initially: their image)
-    num_slots = num_rows
+    index_dtype = torch.int32 if num_rows * _NUM_COARSE < 2**31 else torch.int64
+    device = confidence.device
+    # pixels compete only within their slot (initially: their image)
+    cell = coarse_buckets(confidence).to(index_dtype)
+    cell += row.to(index_dtype) * _NUM_COARSE
+    num_slots, radix = num_rows, _NUM_COARSE
+    active = torch.arange(ranks.numel(), device=device)  # queries not yet at their tie group
     query_slot = query_row
-    count_before = torch.zeros(ranks.shape, dtype=torch.int64, device=key.device)
-    value_before = torch.zeros(ranks.shape, dtype=torch.float64, device=key.device)
-    shift = total_bits
-    for width in digits:
-        shift -= width
-        radix = 1 << width
-        cell = slot * radix + ((key >> shift) & (radix - 1))
-        size = num_slots * radix
-        if binary:  # one integer histogram over (cell, value) pairs gives both sums exactly
-            pairs = torch.bincount(cell * 2 + value, minlength=2 * size).view(num_slots, radix, 2)
-            counts, sums = pairs.sum(2), pairs[..., 1].double()
-        else:
-            counts = torch.bincount(cell, minlength=size).view(num_slots, radix)
-            sums = torch.bincount(cell, weights=value, minlength=size).view(num_slots, radix)
-        cum_counts = counts.cumsum(1)
-        cum_sums = sums.cumsum(1)
-        wanted = (ranks - count_before).unsqueeze(1)
-        digit = torch.searchsorted(cum_counts[query_slot], wanted).squeeze(1).clamp_(max=radix - 1)
-        group_count = counts[query_slot, digit]
-        group_value = sums[query_slot, digit]
-        count_before = count_before + cum_counts[query_slot, digit] - group_count
-        value_before = value_before + cum_sums[query_slot, digit] - group_value
-        if shift == 0:
-            break
+    count_before = torch.zeros(ranks.shape, dtype=torch.int64, device=device)
+    value_before = torch.zeros(ranks.shape, dtype=torch.float64, device=device)
+    group_count = torch.zeros(ranks.shape, dtype=torch.int64, device=device)
+    group_value = torch.zeros(ranks.shape, dtype=torch.float64, device=device)
+    key = digits = None
+    while True:
+        counts, sums = _histogram(cell, value, num_slots, radix)
+        # One search over the histogram cumulated across all slots (non-decreasing): the target
+        # of a query is the pixels of earlier slots plus its rank within its own slot.
+        flat_cum = counts.view(-1).cumsum(0)
+        slot_start = flat_cum.view(num_slots, radix)[:, -1] - counts.sum(1)
+        target = slot_start[query_slot] + ranks[active] - count_before[active]
+        flat = torch.searchsorted(flat_cum, target.unsqueeze(1)).squeeze(1)
+        flat = torch.minimum(flat, (query_slot + 1) * radix - 1)
+        group_count[active] = counts.view(-1)[flat]
+        group_value[active] = sums.view(-1)[flat]
+        count_before[active] += flat_cum[flat] - group_count[active] - slot_start[query_slot]
+        value_before[active] += sums.cumsum(1).view(-1)[flat] - group_value[active]
+        if digits == ():
+            break  # every digit of the exact key is fixed: the group is one confidence value
         # Only pixels in a cell some query landed in matter for the next, finer digit.
-        chosen, query_slot = torch.unique(query_slot * radix + digit, return_inverse=True)
-        lookup = torch.full((size,), -1, dtype=key.dtype, device=key.device)
-        lookup[chosen] = torch.arange(chosen.numel(), dtype=key.dtype, device=key.device)
+        chosen, query_slot = torch.unique(flat, return_inverse=True)
+        lookup = torch.full((num_slots * radix,), -1, dtype=cell.dtype, device=device)
+        lookup[chosen] = torch.arange(chosen.numel(), dtype=cell.dtype, device=device)
         next_slot = lookup.index_select(0, cell)
         keep = (next_slot >= 0).nonzero().squeeze(1)
-        slot, key, value = next_slot[keep], key[keep], value[keep]
+        slot, value = next_slot[keep], value[keep]
         num_slots = chosen.numel()
+        if key is None:  # after the coarse pass: exact keys of the surviving pixels
+            survivors = confidence[keep]
+            # A cell holding a single value (a saturated confidence) is its own tie group.
+            low = survivors.new_full((num_slots,), math.inf).scatter_reduce(
+                0, slot.long(), survivors, "amin")
+            high = survivors.new_full((num_slots,), -math.inf).scatter_reduce(
+                0, slot.long(), survivors, "amax")
+            mixed = low != high
+            if not bool(mixed.all()):
+                renumber = mixed.cumsum(0) - 1
+                open_query = mixed[query_slot]
+                active, query_slot = active[open_query], renumber[query_slot[open_query]]
+                open_pixel = mixed[slot.long()].nonzero().squeeze(1)
+                survivors, value = survivors[open_pixel], value[open_pixel]
+                slot = renumber[slot[open_pixel].long()].to(slot.dtype)
+                num_slots = int(mixed.sum())
+                if num_slots == 0:
+                    break
+            key, digits = descending_keys(survivors)
+            shift = sum(digits)
+        else:
+            key = key[keep]
+        width, digits = digits[0], digits[1:]
+        shift -= width
+        radix = 1 << width
+        cell = slot.to(key.dtype) * radix + ((key >> shift) & (radix - 1))
     return TopSplit(count_before.double(), value_before, group_count.double(), group_value)
 
 

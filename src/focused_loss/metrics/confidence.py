@@ -20,7 +20,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from focused_loss.metrics._ranking import descending_keys, sorted_prefix_sums, split_at_ranks
+from focused_loss.metrics._ranking import sorted_prefix_sums, split_at_ranks
 
 Ties = Literal["average", "include", "sort"]
 AucConvention = Literal["densities", "from_zero"]
@@ -59,7 +59,7 @@ def as_images(
 
     With ``per_image`` a tensor of 3 or more dimensions is a batch: its leading dimension indexes
     images. Otherwise all pixels form one image. Invalid pixels get image index ``B`` (a row no
-    query asks about), which avoids compacting the inputs; their error is set to 0.
+    query asks about), which avoids compacting the inputs; their error is returned unchanged.
     """
     if not isinstance(confidence, Tensor) or not isinstance(error, Tensor):
         raise ValueError("confidence and error must be tensors")
@@ -78,18 +78,15 @@ def as_images(
     if confidence.is_complex() or error.is_complex():
         raise ValueError("confidence and error must be real")
     num_images = confidence.shape[0] if per_image and confidence.ndim >= 3 else 1
-    valid = torch.isfinite(error)
+    valid = error.abs() < math.inf  # false for inf and NaN
     if mask is not None:
-        valid = valid & mask.to(torch.bool)
-    valid = valid.reshape(-1)
+        valid &= mask.to(torch.bool)
     conf = confidence.reshape(-1)
-    if bool((torch.isnan(conf) & valid).any()):
+    if bool(torch.isnan(conf).any()) and bool((torch.isnan(conf) & valid.reshape(-1)).any()):
         raise ValueError("confidence contains NaN at valid pixels")
-    image = torch.arange(num_images, dtype=torch.int32, device=conf.device).repeat_interleave(
-        conf.numel() // num_images
-    )
-    image = torch.where(valid, image, num_images)
-    return conf, torch.where(valid, error.reshape(-1), 0), image, num_images
+    rows = torch.arange(num_images, dtype=torch.int32, device=conf.device).view(-1, 1)
+    image = torch.where(valid.view(num_images, -1), rows, num_images).view(-1)
+    return conf, error.reshape(-1), image, num_images
 
 
 def top_means(
@@ -116,8 +113,7 @@ def top_means(
         sums = sorted_prefix_sums(confidence, image, value, ranks, query_image, num_images + 1)
         means = sums / ranks
     else:
-        key, digits = descending_keys(confidence)
-        split = split_at_ranks(key, digits, image, value, ranks, query_image, num_images + 1)
+        split = split_at_ranks(confidence, image, value, ranks, query_image, num_images + 1)
         group_count = split.group_count.clamp(min=1)
         if ties == "average":
             # random tie-breaking in expectation: the straddling group counts pro rata
@@ -204,7 +200,7 @@ def oracle_roc_curve(
     """
     _check_threshold(threshold)
     grid = _grid(densities, default_densities(error.device), name="densities", low_open=True)
-    _, err, image, _ = as_images(error, error, mask, per_image=False)
+    _, err, image, _ = as_images(-error, error, mask, per_image=False)
     valid = image == 0
     _require_valid(valid.sum().view(1))
     total = float(valid.sum())
@@ -307,7 +303,8 @@ def sparsification_curve(
     grid = _grid(fractions, default_fractions(confidence.device), name="fractions",
                  low_open=False)
     conf, err, image, num_images = as_images(confidence, error, mask, per_image=False)
-    means, num_valid = top_means(conf, err.double(), image, num_images, 1 - grid, ties)
+    value = torch.where(image < num_images, err.double(), 0)  # no inf / NaN in the sums
+    means, num_valid = top_means(conf, value, image, num_images, 1 - grid, ties)
     _require_valid(num_valid)
     return means[0]
 

@@ -1,0 +1,143 @@
+"""Speed and accuracy of the confidence metrics against a straightforward numpy reference.
+
+Two measurements, side by side in one process on the same synthetic data (960x576 images whose
+confidence is a float32 sigmoid with a saturated share of exact 1.0 values, errors that grow as
+the confidence drops, 5% invalid pixels):
+
+1. the exact tie-aware ("average") AUC of one image: ``focused_loss.metrics.roc_curve`` + ``auc``
+   versus numpy ``argsort`` + ``cumsum`` with the same tie rule (searchsorted on the sorted
+   confidences); both must agree to 1e-12.
+2. ``ConfidenceEvaluator`` over a few hundred images versus the numpy per-image loop, and the
+   evaluator's binned whole-dataset ROC versus the exact curve over all pooled pixels.
+
+Run: ``python benchmarks/bench_metrics.py [--images 256] [--threads 1]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+
+import numpy as np
+import torch
+
+from focused_loss.metrics import ConfidenceEvaluator, auc, default_densities, roc_curve
+
+HEIGHT, WIDTH = 576, 960
+THRESHOLD = 1.0
+
+
+def machine() -> str:
+    model = platform.processor() or "unknown CPU"
+    try:
+        with open("/proc/cpuinfo") as info:
+            model = next(line.split(":", 1)[1].strip() for line in info
+                         if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return (f"{model}; torch {torch.__version__} ({torch.get_num_threads()} intra-op threads); "
+            f"numpy {np.__version__}; python {platform.python_version()}")
+
+
+def make_image(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    logits = rng.normal(3.0, 4.0, size=(HEIGHT, WIDTH))
+    logits[rng.random((HEIGHT, WIDTH)) < 0.2] = 40.0  # saturated: exactly 1.0 in float32
+    conf = (1.0 / (1.0 + np.exp(-logits))).astype(np.float32)
+    error = (np.abs(rng.standard_normal((HEIGHT, WIDTH))) * (0.15 + 3.0 * (1.0 - conf)))
+    valid = rng.random((HEIGHT, WIDTH)) > 0.05
+    return conf, error.astype(np.float32), valid
+
+
+def numpy_auc(conf: np.ndarray, error: np.ndarray, valid: np.ndarray,
+              densities: np.ndarray) -> tuple[float, float]:
+    """Reference: tie-aware AUC and full-density error rate by argsort + cumsum.
+
+    The n-th pixel's tie group is found by searchsorted on the sorted confidences and enters
+    pro rata, which is the "average" convention of ``roc_curve``.
+    """
+    c = conf[valid]
+    wrong = error[valid] > THRESHOLD
+    order = np.argsort(-c, kind="stable")
+    ordered = -c[order]  # ascending
+    cum_wrong = np.concatenate([[0], np.cumsum(wrong[order])])
+    total = c.size
+    ranks = np.clip(np.floor(densities * total + 0.5), 1, total).astype(np.int64)
+    cut = ordered[ranks - 1]
+    start = np.searchsorted(ordered, cut, side="left")
+    end = np.searchsorted(ordered, cut, side="right")
+    group = cum_wrong[end] - cum_wrong[start]
+    rates = (cum_wrong[start] + (ranks - start) * group / (end - start)) / ranks
+    return float(np.trapezoid(rates, densities)), float(cum_wrong[-1] / total)
+
+
+def best_of(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
+    parser.add_argument("--images", type=int, default=256, help="images for the accumulator")
+    parser.add_argument("--repeats", type=int, default=7, help="repeats of the one-image timing")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch intra-op threads (numpy's argsort uses one)")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    rng = np.random.default_rng(args.seed)
+    densities = default_densities().numpy()
+    print(f"machine: {machine()}")
+
+    conf, error, valid = make_image(rng)
+    tc, te, tv = torch.from_numpy(conf), torch.from_numpy(error), torch.from_numpy(valid)
+    ours = float(auc(roc_curve(tc, te, mask=tv, threshold=THRESHOLD)))
+    reference = numpy_auc(conf, error, valid, densities)[0]
+    t_ours = best_of(lambda: auc(roc_curve(tc, te, mask=tv, threshold=THRESHOLD)), args.repeats)
+    t_ref = best_of(lambda: numpy_auc(conf, error, valid, densities), args.repeats)
+    tied = 1.0 - np.unique(conf[valid]).size / valid.sum()
+    print(f"\n1. exact tie-aware AUC of one {WIDTH}x{HEIGHT} image ({tied:.0%} of valid pixels "
+          f"tied), best of {args.repeats}")
+    print(f"   numpy argsort+cumsum  {t_ref * 1e3:8.1f} ms   AUC {reference:.10f}")
+    print(f"   focused_loss          {t_ours * 1e3:8.1f} ms   AUC {ours:.10f}")
+    print(f"   speed-up {t_ref / t_ours:.2f}x, |difference| {abs(ours - reference):.1e}")
+
+    evaluator = ConfidenceEvaluator(threshold=THRESHOLD)
+    shape = (args.images, HEIGHT, WIDTH)
+    pooled_conf, pooled_error = torch.empty(shape), torch.empty(shape)
+    pooled_valid = torch.empty(shape, dtype=torch.bool)
+    t_ours = t_ref = 0.0
+    reference_aucs = []
+    for index in range(args.images):
+        conf, error, valid = make_image(rng)
+        tc, te, tv = torch.from_numpy(conf), torch.from_numpy(error), torch.from_numpy(valid)
+        start = time.perf_counter()
+        evaluator.update(tc, te, mask=tv)
+        t_ours += time.perf_counter() - start
+        start = time.perf_counter()
+        reference_aucs.append(numpy_auc(conf, error, valid, densities)[0])
+        t_ref += time.perf_counter() - start
+        pooled_conf[index], pooled_error[index], pooled_valid[index] = tc, te, tv
+    start = time.perf_counter()
+    result = evaluator.compute()
+    t_ours += time.perf_counter() - start
+    exact = roc_curve(pooled_conf, pooled_error, mask=pooled_valid, threshold=THRESHOLD)
+    binned = torch.tensor(result["roc"], dtype=torch.float64)
+    gap = float((binned - exact).abs().max())
+    print(f"\n2. accumulator over {args.images} images ({result['num_pixels']:,} valid pixels)")
+    print(f"   numpy per-image loop      {t_ref:7.2f} s   AUC_avr {np.mean(reference_aucs):.10f}")
+    print(f"   ConfidenceEvaluator       {t_ours:7.2f} s   AUC_avr {result['auc_avr']:.10f}")
+    print(f"   speed-up {t_ref / t_ours:.2f}x, |AUC_avr difference| "
+          f"{abs(result['auc_avr'] - np.mean(reference_aucs)):.1e}")
+    print(f"   binned whole-dataset ROC ({evaluator.num_bins} bins) vs exact pooled curve: "
+          f"max |difference| {gap:.2e}, stated bound max {max(result['roc_bound']):.2e}")
+    print(f"   pooled error rate {result['error_rate']:.4f}, AUC_opt {result['auc_opt']:.4f}, "
+          f"ratio {result['ratio']:.4f}")
+
+
+if __name__ == "__main__":
+    main()
