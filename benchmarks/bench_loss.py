@@ -42,17 +42,13 @@ def saved_bytes(fn) -> int:
     return sum(seen.values())
 
 
-def time_fwd_bwd(fn, leaves, repeats: int) -> float:
-    """Median seconds of forward + backward."""
-    times = []
-    for _ in range(repeats + 2):
-        for leaf in leaves:
-            leaf.grad = None
-        start = time.perf_counter()
-        fn().backward()
-        times.append(time.perf_counter() - start)
-    times = sorted(times[2:])  # drop warm-up
-    return times[len(times) // 2]
+def time_fwd_bwd(fn, leaves) -> float:
+    """Seconds of one forward + backward."""
+    for leaf in leaves:
+        leaf.grad = None
+    start = time.perf_counter()
+    fn().backward()
+    return time.perf_counter() - start
 
 
 def cpu_model() -> str:
@@ -70,7 +66,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--shape", type=int, nargs=4, default=(8, 1, 384, 768))
+    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
     args = parser.parse_args()
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
 
     gen = torch.Generator().manual_seed(0)
     shape = tuple(args.shape)
@@ -95,14 +94,24 @@ def main() -> None:
     map_bytes = pred.numel() * pred.element_size()
     print(f"machine: {cpu_model()}, torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads, shape {shape} float32")
-    print(f"{'loss':32s} {'fwd+bwd ms':>10s} {'x l1':>6s} {'saved MB':>9s} {'maps':>5s}")
-    base = None
-    for name, (fn, leaves) in cases.items():
-        seconds = time_fwd_bwd(fn, leaves, args.repeats)
-        base = seconds if base is None else base
+    # Interleave the cases round by round so that load from other processes hits all alike;
+    # report the minimum (least disturbed) and the median.
+    times: dict[str, list[float]] = {name: [] for name in cases}
+    for round_ in range(args.repeats + 1):
+        for name, (fn, leaves) in cases.items():
+            seconds = time_fwd_bwd(fn, leaves)
+            if round_ > 0:  # round 0 warms up
+                times[name].append(seconds)
+    best = {name: min(ts) for name, ts in times.items()}
+    median = {name: sorted(ts)[len(ts) // 2] for name, ts in times.items()}
+    base = next(iter(cases))
+    print(f"{'loss':32s} {'min ms':>8s} {'x l1':>6s} {'median ms':>10s} {'x l1':>6s} "
+          f"{'saved MB':>9s} {'maps':>5s}")
+    for name, (fn, _) in cases.items():
         saved = saved_bytes(fn)
-        print(f"{name:32s} {seconds * 1e3:10.2f} {seconds / base:6.2f} {saved / 2**20:9.1f} "
-              f"{saved / map_bytes:5.2f}")
+        print(f"{name:32s} {best[name] * 1e3:8.2f} {best[name] / best[base]:6.2f} "
+              f"{median[name] * 1e3:10.2f} {median[name] / median[base]:6.2f} "
+              f"{saved / 2**20:9.1f} {saved / map_bytes:5.2f}")
 
 
 if __name__ == "__main__":

@@ -396,22 +396,24 @@ class _FusedFocusedLoss(torch.autograd.Function):
         return g_pred, g_target, g_source, None, None
 
 
-def _valid_mask(target: Tensor, mask: Tensor | None) -> Tensor:
-    """Bool (bool mask) or float (weights) validity of a chunk; NaN / inf targets are invalid."""
+def _valid_mask(target: Tensor, mask: Tensor | None) -> tuple[Tensor, Tensor]:
+    """``(usable, weight)`` of a chunk: bool "target is finite (and mask is true)", and the weight
+    (the same bool for a bool mask, floats for float weights)."""
     finite = target.abs() < math.inf  # False for NaN and +-inf; cheaper than isfinite
     if mask is None:
-        return finite
+        return finite, finite
     if mask.dtype == torch.bool:
-        return finite.logical_and_(mask)
-    return torch.where(finite, mask, 0.0)
+        usable = finite.logical_and_(mask)
+        return usable, usable
+    return finite, torch.where(finite, mask, 0.0)
 
 
 def _valid_count(target: Tensor, mask: Tensor | None, chunk: int) -> Tensor:
     total = torch.zeros((), dtype=target.dtype, device=target.device)
     for start in range(0, target.numel(), chunk):
         part = slice(start, start + chunk)
-        valid = _valid_mask(target[part], None if mask is None else mask[part])
-        total += valid.sum(dtype=target.dtype)
+        _, weight = _valid_mask(target[part], None if mask is None else mask[part])
+        total += weight.sum(dtype=target.dtype)
     return total
 
 
@@ -424,24 +426,33 @@ def _fused_chunk(
     grad_pred_out: Tensor | None,
     grad_source_out: Tensor | None,
 ) -> Tensor:
-    """Weighted per-element loss of one chunk; writes the scaled gradients into the outputs."""
-    valid = _valid_mask(target, mask)
+    """Weighted per-element loss of one chunk; writes the weighted gradients into the outputs."""
+    usable, weight = _valid_mask(target, mask)
+    zero = pred.new_zeros(())
     # Sanitise before any arithmetic: invalid targets contribute a zero difference.
-    diff = torch.where(valid, pred - target, 0.0)
-    weight = valid if valid.dtype != torch.bool else valid.to(pred.dtype)
-    squared = spec.kind == _L2
+    diff = torch.where(usable, pred - target, zero)
+    if weight.dtype == torch.bool:  # selecting is cheaper than multiplying by a converted mask
+
+        def weigh(x: Tensor, out: Tensor | None = None) -> Tensor:
+            return torch.where(weight, x, zero, out=out)
+
+    else:
+
+        def weigh(x: Tensor, out: Tensor | None = None) -> Tensor:
+            return torch.mul(x, weight, out=out)
 
     if spec.kind == _PLAIN_L1:
         if grad_pred_out is not None:
-            torch.mul(torch.sign(diff), weight, out=grad_pred_out)
-        return diff.abs_().mul_(weight)
+            weigh(torch.sign(diff), out=grad_pred_out)
+        return weigh(diff.abs_())
 
+    squared = spec.kind == _L2
     if spec.from_logits:
         logits = source
-        confidence = torch.sigmoid(logits)
-        prior_c = confidence
+        confidence = prior_c = torch.sigmoid(logits)
+        complement = torch.sigmoid(torch.neg(logits))  # 1 - c without cancellation near c = 1
     else:
-        logits = None
+        logits = complement = None
         confidence = source
         eps = torch.finfo(source.dtype).eps
         prior_c = source.clamp(eps, 1.0 - eps)
@@ -453,28 +464,34 @@ def _fused_chunk(
         scale = scale.square_().mul_(0.5)
     residual = diff.square() if squared else diff.abs()  # rho(y - f)
     data_term = residual.mul_(scale)
+    prior_value, prior_grad = spec.prior.loss_terms(
+        prior_c, logits=logits, complement=complement, need_grad=grad_source_out is not None
+    )
 
     loss = data_term + log_b
-    loss.add_(spec.prior.neg_log_prob(prior_c, logits=logits))
+    _add_(loss, prior_value)
     if spec.full:
-        const = _HALF_LOG_2PI if squared else _LOG_2
-        loss.add_(const + spec.prior.log_normalizer)
-    loss.mul_(weight)
+        loss.add_((_HALF_LOG_2PI if squared else _LOG_2) + spec.prior.log_normalizer)
 
     if grad_pred_out is not None:
         # d/df = rho'(f - y) * scale, rho' = sign (L1) or 2 (f - y) (L2)
         slope = diff.mul_(2.0) if squared else diff.sign_()
-        torch.mul(slope.mul_(scale), weight, out=grad_pred_out)
+        weigh(slope.mul_(scale), out=grad_pred_out)
 
     if grad_source_out is not None:
         # d loss / dc = d log b / dc * (1 - power * rho * scale)
-        grad_c = data_term.mul_(-power).add_(1.0).mul_(grad_log_b)
+        grad_c = torch.rsub(data_term, 1.0, alpha=power).mul_(grad_log_b)
         if logits is not None:
-            # dc/dl = c (1 - c), with 1 - c = sigmoid(-l) for accuracy near c = 1
-            grad_c.mul_(confidence).mul_(torch.sigmoid(-logits))
-        grad_c.add_(spec.prior.grad_neg_log_prob(prior_c, logits=logits))
-        torch.mul(grad_c, weight, out=grad_source_out)
-    return loss
+            grad_c.mul_(confidence).mul_(complement)  # dc/dl = c (1 - c)
+        _add_(grad_c, prior_grad)
+        weigh(grad_c, out=grad_source_out)
+    return weigh(loss, out=loss)
+
+
+def _add_(tensor: Tensor, value: Tensor | float) -> None:
+    """In-place add that skips a constant zero (e.g. the uniform prior's terms)."""
+    if isinstance(value, Tensor) or value != 0.0:
+        tensor.add_(value)
 
 
 def _shape_error(name: str, arg: str, shape: torch.Size, pred_shape: torch.Size) -> ValueError:

@@ -69,6 +69,24 @@ class Prior(ABC):
                 (grad,) = torch.autograd.grad(value.sum(), z)
         return grad
 
+    def loss_terms(
+        self,
+        confidence: Tensor,
+        *,
+        logits: Tensor | None = None,
+        complement: Tensor | None = None,
+        need_grad: bool = True,
+    ) -> tuple[Tensor | float, Tensor | float | None]:
+        """:meth:`neg_log_prob` and (if ``need_grad``) :meth:`grad_neg_log_prob` in one call.
+
+        The fused losses call this once per chunk. ``complement`` is :math:`1 - c` computed
+        without cancellation (``sigmoid(-logits)``), given together with ``logits``. Either term
+        may be a Python float when it is constant. Override it to share work between the terms.
+        """
+        value = self.neg_log_prob(confidence, logits=logits)
+        grad = self.grad_neg_log_prob(confidence, logits=logits) if need_grad else None
+        return value, grad
+
 
 class PowerPrior(Prior):
     r"""The paper's prior :math:`p(c) = (\gamma + 1)\, c^{\gamma}`.
@@ -110,6 +128,12 @@ class PowerPrior(Prior):
             return torch.sigmoid(-logits).mul_(-self.gamma)
         return torch.reciprocal(confidence).mul_(-self.gamma)
 
+    def loss_terms(self, confidence, *, logits=None, complement=None, need_grad=True):
+        if logits is None or complement is None:
+            return super().loss_terms(confidence, logits=logits, need_grad=need_grad)
+        value = torch.nn.functional.logsigmoid(logits).mul_(-self.gamma)
+        return value, (complement * -self.gamma if need_grad else None)
+
     def __repr__(self) -> str:
         return f"{type(self).__name__}(gamma={self.gamma})"
 
@@ -134,6 +158,9 @@ class UniformPrior(PowerPrior):
 
     def grad_neg_log_prob(self, confidence: Tensor, *, logits: Tensor | None = None) -> Tensor:
         return torch.zeros_like(confidence if logits is None else logits)
+
+    def loss_terms(self, confidence, *, logits=None, complement=None, need_grad=True):
+        return 0.0, (0.0 if need_grad else None)
 
     def __repr__(self) -> str:
         return "UniformPrior()"
