@@ -1,6 +1,7 @@
 """Shared fixtures of the training tests: a configuration small enough for a step in ~0.1 s."""
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
 import pytest
 import torch
@@ -28,14 +29,24 @@ TINY = (
 )
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_intra_op_thread():
+@contextmanager
+def one_thread() -> Iterator[None]:
     """Tiny models gain nothing from threads, and on a shared 2-core machine OpenMP threads that
-    wait for each other made these tests ~10x slower; restored afterwards for other folders."""
+    wait for each other made these tests ~10x slower. One thread also fixes the summation order,
+    which the bit-exact comparisons between runs rely on."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_intra_op_thread() -> Iterator[None]:
+    """Every test here runs on one thread (restored afterwards for other folders)."""
+    with one_thread():
+        yield
 
 
 def make_tiny_config(*overrides: str) -> TrainConfig:
@@ -53,5 +64,6 @@ def straight_run(tmp_path_factory) -> tuple[TrainConfig, TrainResult]:
     """An uninterrupted 4-step focused-L1 run crossing an epoch (3 batches each), a learning-rate
     milestone (step 2) and a weight-schedule change (step 3); checkpoints at steps 2 and 4."""
     cfg = make_tiny_config("data.length=6", "train.keep_checkpoints=5")
-    result = train(cfg, tmp_path_factory.mktemp("straight"), progress=False)
+    with one_thread():  # session fixtures start before the module-scoped thread setting
+        result = train(cfg, tmp_path_factory.mktemp("straight"), progress=False)
     return cfg, result

@@ -237,3 +237,10 @@ def test_cuda_device_without_a_gpu_is_a_config_error(tiny_config, tmp_path, monk
     with pytest.raises(ConfigError, match="train.device is 'cuda' but this machine has no"):
         train(tiny_config("train.device=cuda"), tmp_path, progress=False)
     assert not any(tmp_path.iterdir())
+
+
+def test_dataloader_workers_do_not_change_the_run(straight_run, tiny_config, tmp_path):
+    _, reference = straight_run
+    cfg = tiny_config("data.length=6", "train.iterations=2", "train.workers=2")
+    result = train(cfg, tmp_path, progress=False)
+    assert_same_state(result.checkpoint, reference.run_dir / "checkpoints" / "step_0000002.pt")
