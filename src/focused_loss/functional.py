@@ -285,7 +285,9 @@ def _focused(
     dtype = torch.promote_types(dtype, torch.float32)
     if mask is not None and mask.dtype != torch.bool:
         mask = mask.to(dtype)
-    spec = _KernelSpec(kind, variance_map, prior_obj, logits is not None, full, reduction)
+    spec = _KernelSpec(
+        kind, variance_map, prior_obj, logits is not None, full, reduction, torch.is_grad_enabled()
+    )
     return _FusedFocusedLoss.apply(
         pred.to(dtype), target.to(dtype), None if source is None else source.to(dtype), mask, spec
     )
@@ -294,7 +296,7 @@ def _focused(
 class _KernelSpec:
     """Static description of one fused loss evaluation."""
 
-    __slots__ = ("kind", "variance", "prior", "from_logits", "full", "reduction")
+    __slots__ = ("kind", "variance", "prior", "from_logits", "full", "reduction", "grad_enabled")
 
     def __init__(
         self,
@@ -304,6 +306,7 @@ class _KernelSpec:
         from_logits: bool,
         full: bool,
         reduction: str,
+        grad_enabled: bool,
     ) -> None:
         self.kind = kind
         self.variance = variance
@@ -311,6 +314,9 @@ class _KernelSpec:
         self.from_logits = from_logits
         self.full = full
         self.reduction = reduction
+        # Function.forward always runs without grad mode, and needs_input_grad ignores
+        # torch.no_grad(), so the caller's grad mode is recorded to skip gradients in evaluation.
+        self.grad_enabled = grad_enabled
 
 
 # On CPU the elementwise chain runs over chunks of this many elements: each chunk's temporaries
@@ -336,8 +342,8 @@ class _FusedFocusedLoss(torch.autograd.Function):
     @staticmethod
     def forward(ctx, pred, target, source, mask, spec):
         shape = pred.shape
-        need_pred = ctx.needs_input_grad[0] or ctx.needs_input_grad[1]
-        need_source = source is not None and ctx.needs_input_grad[2]
+        need_pred = spec.grad_enabled and (ctx.needs_input_grad[0] or ctx.needs_input_grad[1])
+        need_source = spec.grad_enabled and source is not None and ctx.needs_input_grad[2]
         flat_pred, flat_target = _flat(pred, shape), _flat(target, shape)
         flat_source = None if source is None else _flat(source, shape)
         flat_mask = None if mask is None else _flat(mask, shape)

@@ -405,3 +405,19 @@ def test_registries_resolve_names():
     with pytest.raises(TypeError, match="VarianceMap"):
         FocusedL1(variance=3.0)
     assert priors.resolve(SquarePrior()).__class__ is SquarePrior
+
+
+def test_no_grad_mode_skips_gradient_work():
+    class NoGradPrior(SquarePrior):
+        def grad_neg_log_prob(self, confidence, *, logits=None):
+            raise AssertionError("gradient computed in no-grad mode")
+
+    pred, target, logits, mask = _inputs()
+    loss_fn = FocusedL1(prior=NoGradPrior())
+    with torch.no_grad():
+        loss = loss_fn(pred, target, logits=logits, mask=mask)
+    assert not loss.requires_grad
+    torch.testing.assert_close(loss, FocusedL1(prior=SquarePrior())(pred, target, logits=logits,
+                                                                    mask=mask))
+    with pytest.raises(AssertionError, match="no-grad mode"):
+        loss_fn(pred, target, logits=logits, mask=mask)
