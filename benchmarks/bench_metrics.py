@@ -71,13 +71,29 @@ def numpy_auc(conf: np.ndarray, error: np.ndarray, valid: np.ndarray,
     return float(np.trapezoid(rates, densities)), float(cum_wrong[-1] / total)
 
 
-def best_of(fn, repeats: int) -> float:
-    times = []
+class Clock:
+    """Accumulates wall time and this process's CPU time (the fairer measure on a shared
+    machine: single-threaded work is not charged for the time other processes hold the core)."""
+
+    def __init__(self) -> None:
+        self.wall = self.cpu = 0.0
+
+    def run(self, fn, *args, **kwargs):
+        wall, cpu = time.perf_counter(), time.process_time()
+        result = fn(*args, **kwargs)
+        self.wall += time.perf_counter() - wall
+        self.cpu += time.process_time() - cpu
+        return result
+
+
+def best_of(fn, repeats: int) -> Clock:
+    """The fastest of ``repeats`` runs, by CPU time."""
+    runs = []
     for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return min(times)
+        clock = Clock()
+        clock.run(fn)
+        runs.append(clock)
+    return min(runs, key=lambda clock: clock.cpu)
 
 
 def main() -> None:
@@ -102,37 +118,38 @@ def main() -> None:
     tied = 1.0 - np.unique(conf[valid]).size / valid.sum()
     print(f"\n1. exact tie-aware AUC of one {WIDTH}x{HEIGHT} image ({tied:.0%} of valid pixels "
           f"tied), best of {args.repeats}")
-    print(f"   numpy argsort+cumsum  {t_ref * 1e3:8.1f} ms   AUC {reference:.10f}")
-    print(f"   focused_loss          {t_ours * 1e3:8.1f} ms   AUC {ours:.10f}")
-    print(f"   speed-up {t_ref / t_ours:.2f}x, |difference| {abs(ours - reference):.1e}")
+    print("                          CPU ms   wall ms")
+    print(f"   numpy argsort+cumsum  {t_ref.cpu * 1e3:8.1f} {t_ref.wall * 1e3:8.1f}   "
+          f"AUC {reference:.10f}")
+    print(f"   focused_loss          {t_ours.cpu * 1e3:8.1f} {t_ours.wall * 1e3:8.1f}   "
+          f"AUC {ours:.10f}")
+    print(f"   speed-up {t_ref.cpu / t_ours.cpu:.2f}x CPU ({t_ref.wall / t_ours.wall:.2f}x wall), "
+          f"|difference| {abs(ours - reference):.1e}")
 
     evaluator = ConfidenceEvaluator(threshold=THRESHOLD)
     shape = (args.images, HEIGHT, WIDTH)
     pooled_conf, pooled_error = torch.empty(shape), torch.empty(shape)
     pooled_valid = torch.empty(shape, dtype=torch.bool)
-    t_ours = t_ref = 0.0
+    t_ours, t_ref = Clock(), Clock()
     reference_aucs = []
     for index in range(args.images):
         conf, error, valid = make_image(rng)
         tc, te, tv = torch.from_numpy(conf), torch.from_numpy(error), torch.from_numpy(valid)
-        start = time.perf_counter()
-        evaluator.update(tc, te, mask=tv)
-        t_ours += time.perf_counter() - start
-        start = time.perf_counter()
-        reference_aucs.append(numpy_auc(conf, error, valid, densities)[0])
-        t_ref += time.perf_counter() - start
+        t_ours.run(evaluator.update, tc, te, mask=tv)
+        reference_aucs.append(t_ref.run(numpy_auc, conf, error, valid, densities)[0])
         pooled_conf[index], pooled_error[index], pooled_valid[index] = tc, te, tv
-    start = time.perf_counter()
-    result = evaluator.compute()
-    t_ours += time.perf_counter() - start
+    result = t_ours.run(evaluator.compute)
     exact = roc_curve(pooled_conf, pooled_error, mask=pooled_valid, threshold=THRESHOLD)
     binned = torch.tensor(result["roc"], dtype=torch.float64)
     gap = float((binned - exact).abs().max())
     print(f"\n2. accumulator over {args.images} images ({result['num_pixels']:,} valid pixels)")
-    print(f"   numpy per-image loop      {t_ref:7.2f} s   AUC_avr {np.mean(reference_aucs):.10f}")
-    print(f"   ConfidenceEvaluator       {t_ours:7.2f} s   AUC_avr {result['auc_avr']:.10f}")
-    print(f"   speed-up {t_ref / t_ours:.2f}x, |AUC_avr difference| "
-          f"{abs(result['auc_avr'] - np.mean(reference_aucs)):.1e}")
+    print("                              CPU s   wall s")
+    print(f"   numpy per-image loop      {t_ref.cpu:6.2f} {t_ref.wall:7.2f}   "
+          f"AUC_avr {np.mean(reference_aucs):.10f}")
+    print(f"   ConfidenceEvaluator       {t_ours.cpu:6.2f} {t_ours.wall:7.2f}   "
+          f"AUC_avr {result['auc_avr']:.10f}")
+    print(f"   speed-up {t_ref.cpu / t_ours.cpu:.2f}x CPU ({t_ref.wall / t_ours.wall:.2f}x wall), "
+          f"|AUC_avr difference| {abs(result['auc_avr'] - np.mean(reference_aucs)):.1e}")
     print(f"   binned whole-dataset ROC ({evaluator.num_bins} bins) vs exact pooled curve: "
           f"max |difference| {gap:.2e}, stated bound max {max(result['roc_bound']):.2e}")
     print(f"   pooled error rate {result['error_rate']:.4f}, AUC_opt {result['auc_opt']:.4f}, "

@@ -26,25 +26,35 @@ from torch import Tensor
 # histogram at 2048 bins per (image, query) slot, so memory stays small for a batch of images.
 _DIGITS_32 = (11, 11, 10)
 _DIGITS_64 = (11, 11, 11, 11, 10, 10)
-# Coarse buckets: 16 leading key bits on each side of 0.5 (below: c, above: c - 1). Float keys
-# resolve magnitudes logarithmically, so this is fine near 0 and, through c - 1, near 1, where
-# sigmoid confidences crowd.
+# Coarse buckets of the first pass (see coarse_buckets).
 _COARSE_BITS = 16
-_NUM_COARSE = 2 << _COARSE_BITS
+_NUM_COARSE = 1 << _COARSE_BITS
 
 
 class TopSplit(NamedTuple):
-    """Where the ``n``-th most confident pixel falls, per query.
+    """Where the ``n``-th most confident pixel falls, per image and density (``[B, D]``).
 
-    ``count_before`` / ``value_before``: pixels ranked strictly above the tie group of the
-    ``n``-th pixel and the sum of their values. ``group_count`` / ``group_value``: the same for
-    the tie group itself. All float64 of the query shape.
+    ``ranks``: ``n = round(p N)`` (at least 1). ``count_before`` / ``value_before``: pixels
+    ranked strictly above the tie group of the ``n``-th pixel and the sum of their values.
+    ``group_count`` / ``group_value``: the same for the tie group itself. ``num_valid`` /
+    ``value_total`` (``[B]``): pixels of each image and the sum of their values. All float64.
     """
 
+    ranks: Tensor
     count_before: Tensor
     value_before: Tensor
     group_count: Tensor
     group_value: Tensor
+    num_valid: Tensor
+    value_total: Tensor
+
+
+def density_ranks(densities: Tensor, num_valid: Tensor) -> Tensor:
+    """``[B, D]`` int64 ranks ``round(p N)``, rounding half up as MATLAB's ``int32()`` in the
+    published tools, clamped to ``[1, N]`` (1 for an image without pixels)."""
+    total = num_valid.double().unsqueeze(1)
+    ranks = torch.floor(densities * total + 0.5).clamp(min=1).minimum(total.clamp(min=1))
+    return ranks.to(torch.int64)
 
 
 def _as_ranked_float(confidence: Tensor) -> Tensor:
@@ -74,17 +84,20 @@ def descending_keys(confidence: Tensor) -> tuple[Tensor, tuple[int, ...]]:
 
 
 def coarse_buckets(confidence: Tensor) -> Tensor:
-    """Bucket (int32) in ``[0, 2**17)`` per pixel, non-decreasing as the confidence decreases."""
-    shifted = _as_ranked_float(confidence)  # a fresh tensor: modified in place below
-    high = shifted >= 0.5
-    # c - 1 is exact on [0.5, 2] (Sterbenz) and monotone beyond, so the buckets stay ordered.
-    shifted -= high.to(shifted.dtype)
+    """Bucket (int32) in ``[0, 2**16)`` per pixel, non-decreasing as the confidence decreases.
+
+    The buckets are the 16 leading bits of the float ``y = c - 1`` (``c >= 0.5``, exact up to 2
+    by Sterbenz' lemma) or ``y = c - 2`` (below 0.5, so both halves stay apart). Float bits
+    resolve magnitudes logarithmically, so buckets are finest as ``c -> 1``, where sigmoid
+    confidences crowd. Every step rounds monotonically, so the buckets keep the order.
+    """
+    shifted = _as_ranked_float(confidence) - 1
+    shifted -= (shifted < -0.5).to(shifted.dtype)
     bits = shifted.view(torch.int32 if shifted.dtype == torch.float32 else torch.int64)
     lead = bits >> (bits.element_size() * 8 - _COARSE_BITS)  # signed leading bits
     # As in _ordered_bits: flip the magnitude bits of non-negative values, then read unsigned.
     lead ^= (lead >> (_COARSE_BITS - 1)).bitwise_not_().bitwise_and_((1 << _COARSE_BITS - 1) - 1)
     lead &= (1 << _COARSE_BITS) - 1
-    lead |= high.logical_not_().to(lead.dtype).mul_(1 << _COARSE_BITS)  # below 0.5: after
     return lead.to(torch.int32)
 
 
@@ -99,39 +112,37 @@ def _histogram(cell: Tensor, value: Tensor, num_slots: int, radix: int) -> tuple
     return counts, torch.bincount(cell, weights=value, minlength=size).view(num_slots, radix)
 
 
-def split_at_ranks(
-    confidence: Tensor,
-    row: Tensor,
-    value: Tensor,
-    ranks: Tensor,
-    query_row: Tensor,
-    num_rows: int,
+def split_at_densities(
+    confidence: Tensor, row: Tensor, value: Tensor, densities: Tensor, num_images: int
 ) -> TopSplit:
-    """Locate rank ``ranks[q]`` (1-based, among pixels of row ``query_row[q]``) by radix select.
+    """Locate the ``round(p N)``-th most confident pixel of every image by radix select.
 
     Args:
         confidence: [M] floating confidences (higher ranks first).
-        row: [M] integer image index of each pixel, in ``[0, num_rows)``.
+        row: [M] integer image index of each pixel in ``[0, num_images]``; ``num_images`` marks
+            invalid pixels, which are never selected.
         value: [M] summed over selected pixels: bool (counted exactly in integers) or float64.
-        ranks: [Q] int64, ``1 <= ranks[q] <=`` number of pixels in row ``query_row[q]``.
-        query_row: [Q] int64.
-        num_rows: number of images.
+        densities: [D] float64 in ``(0, 1]``.
+        num_images: number of images ``B``.
     """
+    num_rows = num_images + 1
     index_dtype = torch.int32 if num_rows * _NUM_COARSE < 2**31 else torch.int64
     device = confidence.device
     # pixels compete only within their slot (initially: their image)
     cell = coarse_buckets(confidence).to(index_dtype)
     cell += row.to(index_dtype) * _NUM_COARSE
     num_slots, radix = num_rows, _NUM_COARSE
+    counts, sums = _histogram(cell, value, num_slots, radix)
+    num_valid, value_total = counts[:num_images].sum(1), sums[:num_images].sum(1)
+    ranks = density_ranks(densities, num_valid).view(-1)
+    query_slot = torch.arange(num_images, device=device).repeat_interleave(densities.numel())
     active = torch.arange(ranks.numel(), device=device)  # queries not yet at their tie group
-    query_slot = query_row
     count_before = torch.zeros(ranks.shape, dtype=torch.int64, device=device)
     value_before = torch.zeros(ranks.shape, dtype=torch.float64, device=device)
     group_count = torch.zeros(ranks.shape, dtype=torch.int64, device=device)
     group_value = torch.zeros(ranks.shape, dtype=torch.float64, device=device)
     key = digits = None
     while True:
-        counts, sums = _histogram(cell, value, num_slots, radix)
         # One search over the histogram cumulated across all slots (non-decreasing): the target
         # of a query is the pixels of earlier slots plus its rank within its own slot.
         flat_cum = counts.view(-1).cumsum(0)
@@ -179,19 +190,26 @@ def split_at_ranks(
         shift -= width
         radix = 1 << width
         cell = slot.to(key.dtype) * radix + ((key >> shift) & (radix - 1))
-    return TopSplit(count_before.double(), value_before, group_count.double(), group_value)
+        counts, sums = _histogram(cell, value, num_slots, radix)
+    shape = (num_images, densities.numel())
+    return TopSplit(ranks.view(shape).double(), count_before.view(shape).double(),
+                    value_before.view(shape), group_count.view(shape).double(),
+                    group_value.view(shape), num_valid.double(), value_total.double())
 
 
 def sorted_prefix_sums(
-    confidence: Tensor, row: Tensor, value: Tensor, ranks: Tensor, query_row: Tensor,
-    num_rows: int,
-) -> Tensor:
-    """Sum of ``value`` over the first ``ranks[q]`` pixels of row ``query_row[q]`` in a stable
-    descending sort of ``confidence`` (ties keep their input order)."""
+    confidence: Tensor, row: Tensor, value: Tensor, densities: Tensor, num_images: int
+) -> tuple[Tensor, Tensor, Tensor]:
+    """``(sums [B, D], ranks [B, D], num_valid [B])``: sum of ``value`` over the first
+    ``round(p N)`` pixels of each image in a stable descending sort of ``confidence`` (ties keep
+    their input order). ``row`` as in :func:`split_at_densities`."""
     value = value.double()
+    row = row.long()
     order = torch.sort(confidence, descending=True, stable=True).indices
     order = order[torch.sort(row[order], stable=True).indices]  # group by image, keep the order
     cum = torch.cat([value.new_zeros(1), value[order].cumsum(0)])
-    row_count = torch.bincount(row, minlength=num_rows)
-    start = (row_count.cumsum(0) - row_count)[query_row]
-    return cum[start + ranks] - cum[start]
+    row_count = torch.bincount(row, minlength=num_images + 1)
+    num_valid = row_count[:num_images]
+    ranks = density_ranks(densities, num_valid)
+    start = (row_count.cumsum(0) - row_count)[:num_images].unsqueeze(1)
+    return cum[start + ranks] - cum[start], ranks.double(), num_valid.double()

@@ -20,7 +20,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from focused_loss.metrics._ranking import sorted_prefix_sums, split_at_ranks
+from focused_loss.metrics._ranking import sorted_prefix_sums, split_at_densities
 
 Ties = Literal["average", "include", "sort"]
 AucConvention = Literal["densities", "from_zero"]
@@ -92,39 +92,34 @@ def as_images(
 def top_means(
     confidence: Tensor, value: Tensor, image: Tensor, num_images: int, densities: Tensor,
     ties: str,
-) -> tuple[Tensor, Tensor]:
+) -> tuple[Tensor, Tensor, Tensor]:
     """Mean of ``value`` over the ``round(p N)`` most confident valid pixels of every image.
 
     ``image`` is :func:`as_images`' index (``num_images`` for invalid pixels) and ``value``
-    per pixel, bool (a rate, counted exactly) or float64. Returns ``(means [B, D] float64,
-    num_valid [B] int64)``; images without a valid pixel get zeros.
+    per pixel, bool (a rate, counted exactly) or float64. Returns ``(means [B, D],
+    num_valid [B], value_total [B])`` in float64; images without a valid pixel get zeros.
     """
     if ties not in _TIES:
         raise ValueError(f"ties must be one of {_TIES}, got {ties!r}")
-    num_valid = torch.bincount(image, minlength=num_images + 1)[:num_images]
-    total = num_valid.double().unsqueeze(1)
-    # round half up, as MATLAB's int32() in the published tools; at least one pixel
-    ranks = torch.floor(densities * total + 0.5).clamp(min=1).minimum(total.clamp(min=1))
-    ranks = ranks.to(torch.int64).reshape(-1)
-    query_image = torch.arange(num_images, device=image.device).repeat_interleave(
-        densities.numel()
-    )
     if ties == "sort":
-        sums = sorted_prefix_sums(confidence, image, value, ranks, query_image, num_images + 1)
+        sums, ranks, num_valid = sorted_prefix_sums(confidence, image, value, densities,
+                                                    num_images)
         means = sums / ranks
+        value_total = torch.bincount(image, weights=value.double(),
+                                     minlength=num_images + 1)[:num_images]
     else:
-        split = split_at_ranks(confidence, image, value, ranks, query_image, num_images + 1)
-        group_count = split.group_count.clamp(min=1)
+        split = split_at_densities(confidence, image, value, densities, num_images)
+        ranks, num_valid, value_total = split.ranks, split.num_valid, split.value_total
         if ties == "average":
             # random tie-breaking in expectation: the straddling group counts pro rata
             taken = ranks - split.count_before
-            means = (split.value_before + taken * split.group_value / group_count) / ranks
+            share = taken * split.group_value / split.group_count.clamp(min=1)
+            means = (split.value_before + share) / ranks
         else:  # "include": the whole straddling group, i.e. selection by conf >= percentile
             means = (split.value_before + split.group_value) / (
                 split.count_before + split.group_count
             ).clamp(min=1)
-    means = means.view(num_images, densities.numel())
-    return torch.where(num_valid.unsqueeze(1) > 0, means, torch.zeros_like(means)), num_valid
+    return torch.where(num_valid.unsqueeze(1) > 0, means, 0), num_valid, value_total
 
 
 def _require_valid(num_valid: Tensor) -> None:
@@ -185,7 +180,7 @@ def roc_curve(
                  low_open=True)
     conf, err, image, num_images = as_images(confidence, error, mask, per_image=False)
     wrong = err > threshold
-    rates, num_valid = top_means(conf, wrong, image, num_images, grid, ties)
+    rates, num_valid, _ = top_means(conf, wrong, image, num_images, grid, ties)
     _require_valid(num_valid)
     return rates[0]
 
@@ -304,7 +299,7 @@ def sparsification_curve(
                  low_open=False)
     conf, err, image, num_images = as_images(confidence, error, mask, per_image=False)
     value = torch.where(image < num_images, err.double(), 0)  # no inf / NaN in the sums
-    means, num_valid = top_means(conf, value, image, num_images, 1 - grid, ties)
+    means, num_valid, _ = top_means(conf, value, image, num_images, 1 - grid, ties)
     _require_valid(num_valid)
     return means[0]
 

@@ -16,6 +16,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
+from focused_loss.metrics._ranking import density_ranks
 from focused_loss.metrics.confidence import (
     _CONVENTIONS,
     AucConvention,
@@ -223,29 +224,32 @@ class ConfidenceEvaluator(_SummedState):
         return state
 
     def bin_index(self, confidence: Tensor) -> Tensor:
-        """Histogram bin (int64, ascending with confidence) of each confidence in ``[0, 1]``."""
+        """Histogram bin (int32, ascending with confidence) of each confidence in ``[0, 1]``.
+
+        Values outside ``[0, 1]`` give NaN logits; :meth:`update` rejects them.
+        """
         limit = self.LOGIT_RANGE
-        scaled = (confidence.double().logit().clamp(-limit, limit) + limit) / (2 * limit)
-        return (scaled * self.num_bins).floor().clamp(0, self.num_bins - 1).to(torch.int64)
+        scaled = confidence.float().logit().clamp_(-limit, limit)  # monotone, so bins are too
+        scaled.add_(limit).mul_(self.num_bins / (2 * limit)).floor_()
+        return scaled.clamp_(0, self.num_bins - 1).to(torch.int32)
 
     @torch.no_grad()
     def update(self, confidence: Tensor, error: Tensor, mask: Tensor | None = None) -> None:
         """Add one image (``[H, W]``) or a batch (leading dimension = images)."""
         conf, err, image, num_images = as_images(confidence, error, mask, per_image=True)
         valid = image < num_images
-        if bool(((conf < 0) | (conf > 1)).logical_and(valid).any()):
+        outside = (conf < 0) | (conf > 1)
+        if bool(outside.any()) and bool(outside.logical_and_(valid).any()):
             raise ValueError("ConfidenceEvaluator needs confidence in [0, 1] at valid pixels")
+        bins = self.bin_index(conf)
         state = self._ensure_state(conf.device)
         grid = self.densities.to(conf.device)
-        wrong = err > self.threshold
-        rates, num_valid = top_means(conf, wrong, image, num_images, grid, "average")
-        seen = num_valid > 0
-        total = num_valid.double()
-        num_wrong = torch.bincount(image, weights=wrong.double(), minlength=num_images + 1)
-        eps = num_wrong[:num_images] / total.clamp(min=1)
-        ranks = torch.floor(grid * total.unsqueeze(1) + 0.5).clamp(min=1)
-        ranks = ranks.minimum(total.clamp(min=1).unsqueeze(1))
-        oracle = (ranks - (total - num_wrong[:num_images]).unsqueeze(1)).clamp(min=0) / ranks
+        wrong = err > self.threshold  # invalid pixels are never counted (image index B)
+        rates, total, num_wrong = top_means(conf, wrong, image, num_images, grid, "average")
+        seen = total > 0
+        eps = num_wrong / total.clamp(min=1)
+        ranks = density_ranks(grid, total).double()
+        oracle = (ranks - (total - num_wrong).unsqueeze(1)).clamp(min=0) / ranks
         per_image = {
             "sum_auc": auc(rates, grid, convention=self.convention),
             "sum_error_rate": eps,
@@ -258,9 +262,10 @@ class ConfidenceEvaluator(_SummedState):
         state["num_images"] += num_seen
         state["num_skipped"] += num_images - num_seen
         state["num_pixels"] += float(total.sum())
-        state["num_wrong"] += float(num_wrong[:num_images].sum())
-        bins = torch.where(valid, self.bin_index(conf), self.num_bins)  # invalid: extra bin
-        pairs = torch.bincount(bins * 2 + wrong, minlength=2 * self.num_bins + 2)[:-2]
+        state["num_wrong"] += float(num_wrong.sum())
+        # invalid pixels go to an extra bin pair, dropped below
+        pairs = torch.where(valid, bins, self.num_bins).mul_(2).add_(wrong)
+        pairs = torch.bincount(pairs, minlength=2 * self.num_bins + 2)[:-2]
         pairs = pairs.view(self.num_bins, 2).to(state["hist_count"].device, torch.float64)
         state["hist_count"] += pairs.sum(1)
         state["hist_wrong"] += pairs[:, 1]
