@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import statistics
 import subprocess
 import time
 from collections.abc import Callable
@@ -44,7 +43,11 @@ def cpu_model() -> str:
 
 
 def timed(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
-    """Median wall time of ``fn`` in seconds, after ``warmup`` untimed calls."""
+    """Best wall time of ``fn`` in seconds, after ``warmup`` untimed calls.
+
+    The minimum, not the median: on a shared machine other processes only ever add time, so the
+    fastest repeat is the closest to the cost of ``fn`` itself.
+    """
     for _ in range(warmup):
         fn()
     times = []
@@ -52,7 +55,7 @@ def timed(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
         start = time.perf_counter()
         fn()
         times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    return min(times)
 
 
 def correlation_forward_backward(correlate, left, right, max_displacement, weight):
@@ -78,7 +81,7 @@ def bench_correlation(repeats: int) -> None:
     max_error = max(
         (a - r).abs().max().item() for a, r in zip(results["fast"], results["loop"], strict=True)
     )
-    print(f"\n## correlation forward+backward, B={b} C={c} H={h} W={w} D={d}")
+    print(f"\n## correlation forward+backward, B={b} C={c} H={h} W={w} D={d}, best of {repeats}")
     print("| version | time (ms) | speed-up |")
     print("|---|---|---|")
     print(f"| loop (reference) | {times['loop'] * 1e3:.1f} | 1.0x |")
@@ -121,7 +124,7 @@ def correlation_time_in_step(width: float, batch: int, size: tuple[int, int], st
     right = torch.randn(*shape, generator=g, requires_grad=True)
     weight = torch.randn(batch, 81, *shape[-2:], generator=g)
     return timed(
-        lambda: correlation_forward_backward(correlation_1d, left, right, 40, weight), steps + 2
+        lambda: correlation_forward_backward(correlation_1d, left, right, 40, weight), 3 * steps
     )
 
 
@@ -159,7 +162,7 @@ def bench_demo_sizes(steps: int) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=2, help="intra-op threads")
-    parser.add_argument("--steps", type=int, default=3, help="timed repeats per measurement")
+    parser.add_argument("--steps", type=int, default=3, help="timed repeats (best one reported)")
     parser.add_argument("--batch", type=int, default=1, help="batch of the 256x512 steps")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
