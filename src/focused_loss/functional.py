@@ -402,24 +402,19 @@ class _FusedFocusedLoss(torch.autograd.Function):
         return g_pred, g_target, g_source, None, None
 
 
-def _valid_mask(target: Tensor, mask: Tensor | None) -> tuple[Tensor, Tensor]:
-    """``(usable, weight)`` of a chunk: bool "target is finite (and mask is true)", and the weight
-    (the same bool for a bool mask, floats for float weights)."""
-    finite = target.abs() < math.inf  # False for NaN and +-inf; cheaper than isfinite
-    if mask is None:
-        return finite, finite
-    if mask.dtype == torch.bool:
-        usable = finite.logical_and_(mask)
-        return usable, usable
-    return finite, torch.where(finite, mask, 0.0)
+def _weight(target: Tensor, mask: Tensor | None) -> Tensor:
+    """Float weight of a chunk: 0 where the target is NaN or +-inf, else the mask (1 if none)."""
+    # |y| < inf is False for NaN and +-inf; written straight into floats, it is several times
+    # cheaper than isfinite followed by a conversion.
+    weight = torch.lt(target.abs(), math.inf, out=torch.empty_like(target))
+    return weight if mask is None else weight.mul_(mask)
 
 
 def _valid_count(target: Tensor, mask: Tensor | None, chunk: int) -> Tensor:
     total = torch.zeros((), dtype=target.dtype, device=target.device)
     for start in range(0, target.numel(), chunk):
         part = slice(start, start + chunk)
-        _, weight = _valid_mask(target[part], None if mask is None else mask[part])
-        total += weight.sum(dtype=target.dtype)
+        total += _weight(target[part], None if mask is None else mask[part]).sum()
     return total
 
 
@@ -433,24 +428,15 @@ def _fused_chunk(
     grad_source_out: Tensor | None,
 ) -> Tensor:
     """Weighted per-element loss of one chunk; writes the weighted gradients into the outputs."""
-    usable, weight = _valid_mask(target, mask)
-    zero = pred.new_zeros(())
-    # Sanitise before any arithmetic: invalid targets contribute a zero difference.
-    diff = torch.where(usable, pred - target, zero)
-    if weight.dtype == torch.bool:  # selecting is cheaper than multiplying by a converted mask
-
-        def weigh(x: Tensor, out: Tensor | None = None) -> Tensor:
-            return torch.where(weight, x, zero, out=out)
-
-    else:
-
-        def weigh(x: Tensor, out: Tensor | None = None) -> Tensor:
-            return torch.mul(x, weight, out=out)
+    weight = _weight(target, mask)
+    # Sanitise before any arithmetic: a NaN / inf target becomes 0, so its (zero-weight) loss and
+    # gradients are finite. A NaN prediction is left alone and shows in the loss.
+    diff = torch.sub(pred, torch.nan_to_num(target, nan=0.0, posinf=0.0, neginf=0.0))
 
     if spec.kind == _PLAIN_L1:
         if grad_pred_out is not None:
-            weigh(torch.sign(diff), out=grad_pred_out)
-        return weigh(diff.abs_())
+            torch.mul(torch.sign(diff), weight, out=grad_pred_out)
+        return diff.abs_().mul_(weight)
 
     squared = spec.kind == _L2
     if spec.from_logits:
@@ -482,7 +468,7 @@ def _fused_chunk(
     if grad_pred_out is not None:
         # d/df = rho'(f - y) * scale, rho' = sign (L1) or 2 (f - y) (L2)
         slope = diff.mul_(2.0) if squared else diff.sign_()
-        weigh(slope.mul_(scale), out=grad_pred_out)
+        torch.mul(slope.mul_(scale), weight, out=grad_pred_out)
 
     if grad_source_out is not None:
         # d loss / dc = d log b / dc * (1 - power * rho * scale)
@@ -490,8 +476,8 @@ def _fused_chunk(
         if logits is not None:
             grad_c.mul_(confidence).mul_(complement)  # dc/dl = c (1 - c)
         _add_(grad_c, prior_grad)
-        weigh(grad_c, out=grad_source_out)
-    return weigh(loss, out=loss)
+        torch.mul(grad_c, weight, out=grad_source_out)
+    return loss.mul_(weight)
 
 
 def _add_(tensor: Tensor, value: Tensor | float) -> None:
