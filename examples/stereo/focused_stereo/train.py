@@ -570,7 +570,9 @@ def train(
         TrainingError: a non-finite loss (naming the step; the last checkpoint stays intact).
         UserError: ``run_dir`` already holds a run and ``resume`` is False.
 
-    Under ``torchrun`` every process calls ``train`` with the same arguments.
+    Under ``torchrun`` every process calls ``train`` with the same arguments; on several machines
+    ``run_dir`` must be on a file system they share (every process reads the checkpoint it resumes
+    from, rank 0 writes).
     """
     run_dir = Path(run_dir)
     ctx = init_distributed(cfg.train.device)
