@@ -350,21 +350,16 @@ class _FusedFocusedLoss(torch.autograd.Function):
         n = flat_pred.numel()
         chunk = _CPU_CHUNK if pred.device.type == "cpu" else max(n, 1)
 
-        # The mean's denominator is needed before the gradients are scaled, so count first.
-        inv_count = None
-        if spec.reduction == "mean":
-            count = _valid_count(flat_target, flat_mask, chunk)
-            inv_count = torch.where(count > 0, count, torch.ones_like(count)).reciprocal()
-
         like = flat_pred
         per_element = torch.empty_like(like) if spec.reduction == "none" else None
         grad_pred = torch.empty_like(like) if need_pred else None
         grad_source = torch.empty_like(like) if need_source else None
         total = torch.zeros((), dtype=like.dtype, device=like.device)
+        count = torch.zeros_like(total)  # the mean's denominator: total weight
         with torch.autocast(device_type=pred.device.type, enabled=False):
             for start in range(0, n, chunk):
                 part = slice(start, start + chunk)
-                loss = _fused_chunk(
+                loss, weight = _fused_chunk(
                     spec,
                     flat_pred[part],
                     flat_target[part],
@@ -377,6 +372,11 @@ class _FusedFocusedLoss(torch.autograd.Function):
                     per_element[part] = loss
                 else:
                     total += loss.sum()
+                    count += weight.sum()
+        inv_count = None
+        if spec.reduction == "mean":
+            # An empty mask gives 0 / 1 = 0 instead of 0 / 0, without a data-dependent branch.
+            inv_count = torch.where(count > 0, count, torch.ones_like(count)).reciprocal()
         ctx.shapes = (shape, None if source is None else source.shape)
         ctx.save_for_backward(grad_pred, grad_source, inv_count)
         if per_element is not None:
@@ -410,14 +410,6 @@ def _weight(target: Tensor, mask: Tensor | None) -> Tensor:
     return weight if mask is None else weight.mul_(mask)
 
 
-def _valid_count(target: Tensor, mask: Tensor | None, chunk: int) -> Tensor:
-    total = torch.zeros((), dtype=target.dtype, device=target.device)
-    for start in range(0, target.numel(), chunk):
-        part = slice(start, start + chunk)
-        total += _weight(target[part], None if mask is None else mask[part]).sum()
-    return total
-
-
 def _fused_chunk(
     spec: _KernelSpec,
     pred: Tensor,
@@ -426,8 +418,8 @@ def _fused_chunk(
     mask: Tensor | None,
     grad_pred_out: Tensor | None,
     grad_source_out: Tensor | None,
-) -> Tensor:
-    """Weighted per-element loss of one chunk; writes the weighted gradients into the outputs."""
+) -> tuple[Tensor, Tensor]:
+    """Weighted per-element loss and weight of one chunk; writes the weighted gradients."""
     weight = _weight(target, mask)
     # Sanitise before any arithmetic: a NaN / inf target becomes 0, so its (zero-weight) loss and
     # gradients are finite. A NaN prediction is left alone and shows in the loss.
@@ -436,7 +428,7 @@ def _fused_chunk(
     if spec.kind == _PLAIN_L1:
         if grad_pred_out is not None:
             torch.mul(torch.sign(diff), weight, out=grad_pred_out)
-        return diff.abs_().mul_(weight)
+        return diff.abs_().mul_(weight), weight
 
     squared = spec.kind == _L2
     if spec.from_logits:
@@ -477,7 +469,7 @@ def _fused_chunk(
             grad_c.mul_(confidence).mul_(complement)  # dc/dl = c (1 - c)
         _add_(grad_c, prior_grad)
         torch.mul(grad_c, weight, out=grad_source_out)
-    return loss.mul_(weight)
+    return loss.mul_(weight), weight
 
 
 def _add_(tensor: Tensor, value: Tensor | float) -> None:
