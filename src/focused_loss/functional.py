@@ -16,12 +16,16 @@ the prior's :math:`\log Z` are added, so :math:`\ell_i` is the exact negative lo
 Implementation notes, shared by every loss here:
 
 * Elements whose target is NaN or :math:`\pm\infty`, or whose ``mask`` is false / zero, are invalid.
-  Their difference is replaced by zero before any further arithmetic, so they contribute exactly
-  zero to the loss and to every gradient.
+  Non-finite targets are replaced by zero before any further arithmetic and every invalid element
+  gets weight zero, so it contributes exactly zero to the loss and to every gradient. A NaN
+  *prediction* is not hidden: it shows in the loss.
 * The elementwise math and its derivatives are fused into one :class:`torch.autograd.Function`
   that computes the gradients during the forward pass and saves only them: one full-size map per
   input that needs a gradient (prediction and confidence, so two for training). Its backward is a
-  single multiplication. It is differentiable once: double backward is not supported.
+  single multiplication. It is differentiable once: double backward (``create_graph=True``
+  followed by another backward) raises a ``RuntimeError``. On CPU the chain runs over chunks of
+  :math:`2^{18}` elements so that its temporaries stay in cache; elsewhere in one piece. Under
+  ``torch.no_grad()`` no gradient work is done.
 * Computation runs in at least float32, also under :func:`torch.autocast`; gradients flow back in
   the inputs' dtypes.
 * Nothing here synchronises with the device unless ``validate_args=True``.
