@@ -244,3 +244,39 @@ def test_reproduce_paper_needs_data_and_gpu(tmp_path, capsys):
                  "--out", str(tmp_path / "o")]) == 2
     assert "GPU" in _one_line_error(capsys, "reproduce")
     assert not (tmp_path / "o").exists()
+
+
+def _free_port():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_evaluation_under_two_processes_matches_one(runs, tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    args = ["-m", "focused_stereo", "evaluate", "--checkpoint", str(_checkpoint(runs, "focused")),
+            "--dataset", "flying-shapes", "--limit", "3", "--panels", "0", "--no-progress",
+            "--device", "cpu"]
+    single = tmp_path / "single"
+    assert main(args[2:] + ["--out", str(single)]) == 0
+    env = dict(os.environ, WORLD_SIZE="2", MASTER_ADDR="127.0.0.1",
+               MASTER_PORT=str(_free_port()), OMP_NUM_THREADS="1")
+    merged = tmp_path / "merged"
+    ranks = [subprocess.Popen([sys.executable, *args, "--out", str(merged)],
+                              env=dict(env, RANK=str(r), LOCAL_RANK=str(r)),
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+             for r in range(2)]
+    outputs = [p.communicate(timeout=120)[0].decode() for p in ranks]
+    assert [p.returncode for p in ranks] == [0, 0], outputs
+    one = json.loads((single / "metrics.json").read_text())["models"]
+    two = json.loads((merged / "metrics.json").read_text())
+    assert two["num_images"] == 3
+    for name, entry in one.items():
+        for key in ("epe", "bad1", "bad3", "d1_all", "auc_avr", "auc_opt", "ratio"):
+            # One thread per process here, two in this process: convolutions round differently.
+            assert two["models"][name][key] == pytest.approx(entry[key], rel=1e-6), key
