@@ -98,7 +98,7 @@ def best_of(fn, repeats: int) -> Clock:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
-    parser.add_argument("--images", type=int, default=256, help="images for the accumulator")
+    parser.add_argument("--images", type=int, default=200, help="images for the accumulator")
     parser.add_argument("--repeats", type=int, default=7, help="repeats of the one-image timing")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch intra-op threads (numpy's argsort uses one)")

@@ -58,10 +58,10 @@ def density_ranks(densities: Tensor, num_valid: Tensor) -> Tensor:
 
 
 def _as_ranked_float(confidence: Tensor) -> Tensor:
-    """float32 for float16 / bfloat16 / float32 (widened exactly), else float64; -0.0 is +0.0."""
+    """float32 for float16 / bfloat16 / float32 (widened exactly), else float64 (may alias)."""
     if confidence.dtype in (torch.float16, torch.bfloat16, torch.float32):
-        return confidence.float() + 0.0
-    return confidence.double() + 0.0
+        return confidence.float()
+    return confidence.double()
 
 
 def _ordered_bits(x: Tensor) -> Tensor:
@@ -79,7 +79,7 @@ def descending_keys(confidence: Tensor) -> tuple[Tensor, tuple[int, ...]]:
     anything else (ranked as float64). Equal floats get equal keys (``-0.0`` is ``+0.0``),
     distinct floats distinct keys. Digits are read with ``(key >> shift) & mask``.
     """
-    x = _as_ranked_float(confidence)
+    x = _as_ranked_float(confidence) + 0.0  # -0.0 + 0.0 = +0.0
     return _ordered_bits(x), (_DIGITS_32 if x.dtype == torch.float32 else _DIGITS_64)
 
 
