@@ -68,7 +68,10 @@ def reduce_loss(
         \text{sum} = \sum_i w_i \ell_i, \qquad \text{none} = (w_i \ell_i)_i.
 
     When every weight is zero (an empty mask) "mean" returns 0 with zero, finite gradients rather
-    than :math:`0/0`. No host synchronisation happens.
+    than :math:`0/0`. No host synchronisation happens. The focused losses apply exactly this
+    reduction inside their fused kernel (so that the per-element map need not be stored);
+    ``reduce_loss(loss(..., reduction="none"), weight, "mean", weighted=True)`` equals
+    ``loss(..., reduction="mean")``.
 
     Args:
         loss: per-element loss.

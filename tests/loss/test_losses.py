@@ -421,3 +421,27 @@ def test_no_grad_mode_skips_gradient_work():
                                                                     mask=mask))
     with pytest.raises(AssertionError, match="no-grad mode"):
         loss_fn(pred, target, logits=logits, mask=mask)
+
+
+@pytest.mark.parametrize("reduction", ["mean", "sum"])
+def test_reduce_loss_is_the_losses_reduction(reduction):
+    pred, target, logits, mask = _inputs()
+    weight = torch.rand(mask.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+    for m in (mask, weight):
+        for fn, _, _ in LOSSES.values():
+            none = fn(pred, target, logits=logits, mask=m, reduction="none")
+            reduced = fn(pred, target, logits=logits, mask=m, reduction=reduction)
+            torch.testing.assert_close(FF.reduce_loss(none, m, reduction, weighted=True), reduced)
+
+
+def test_reduce_loss_weights_broadcast_and_empty():
+    loss = torch.arange(12.0).view(2, 3, 2).requires_grad_(True)
+    mask = torch.tensor([True, False]).view(2, 1, 1)
+    torch.testing.assert_close(FF.reduce_loss(loss, mask), loss[0].mean())
+    torch.testing.assert_close(FF.reduce_loss(loss, mask, "sum"), loss[0].sum())
+    assert FF.reduce_loss(loss, mask, "none").shape == loss.shape
+    empty = FF.reduce_loss(loss, torch.zeros_like(mask))
+    (g,) = torch.autograd.grad(empty, loss)
+    assert empty.item() == 0 and torch.all(g == 0)
+    with pytest.raises(ValueError, match="reduction"):
+        FF.reduce_loss(loss, reduction="max")
