@@ -349,7 +349,9 @@ def _apply_override(data: dict[str, Any], override: str) -> None:
                     f"override {override!r}: value is not valid YAML ({error})"
                 ) from None
         else:
-            child = node.setdefault(part, {})
+            if node.get(part) is None:  # absent, or an empty section in the YAML file
+                node[part] = {}
+            child = node[part]
             if not isinstance(child, dict):
                 raise ConfigError(f"'{'.'.join(parts[: depth + 1])}' must be a mapping")
             node, cls = child, tp

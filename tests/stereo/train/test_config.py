@@ -111,9 +111,9 @@ def test_missing_yaml_file(tmp_path):
 
 def test_partial_yaml_keeps_defaults(tmp_path):
     path = tmp_path / "partial.yaml"
-    path.write_text("loss:\n  gamma: 2\n")
-    cfg = load_config(path)
-    assert cfg.loss.gamma == 2.0
+    path.write_text("loss:\n  gamma: 2\nmodel:\n")
+    cfg = load_config(path, overrides=["model.width=0.5"])
+    assert cfg.loss.gamma == 2.0 and cfg.model.width == 0.5
     assert cfg.optim == TrainConfig().optim
 
 
