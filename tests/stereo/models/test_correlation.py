@@ -12,6 +12,7 @@ CASES = [
     (1, 4, 3, 5, 6, None),  # W smaller than the 13 displacements
     (1, 2, 1, 1, 2, None),  # single column: only d = 0 is in range
     (1, 6, 2, 9, 0, None),  # D = 0: plain channel mean of the product
+    (1, 2, 1, 300, 40, None),  # wide: the automatic tiling splits the row product
 ]
 
 
