@@ -86,18 +86,18 @@ def descending_keys(confidence: Tensor) -> tuple[Tensor, tuple[int, ...]]:
 def coarse_buckets(confidence: Tensor) -> Tensor:
     """Bucket (int32) in ``[0, 2**16)`` per pixel, non-decreasing as the confidence decreases.
 
-    The buckets are the 16 leading bits of the float ``y = c - 1`` (``c >= 0.5``, exact up to 2
-    by Sterbenz' lemma) or ``y = c - 2`` (below 0.5, so both halves stay apart). Float bits
+    The buckets are the 16 leading bits of the float ``z = 1 - c`` (for ``c >= 0.5``, exact up
+    to 2 by Sterbenz' lemma) or ``z = 2 - c`` (below 0.5, so both halves stay apart). Float bits
     resolve magnitudes logarithmically, so buckets are finest as ``c -> 1``, where sigmoid
     confidences crowd. Every step rounds monotonically, so the buckets keep the order.
     """
-    shifted = _as_ranked_float(confidence) - 1
-    shifted -= (shifted < -0.5).to(shifted.dtype)
-    bits = shifted.view(torch.int32 if shifted.dtype == torch.float32 else torch.int64)
+    z = 1 - _as_ranked_float(confidence)
+    z += (z > 0.5).to(z.dtype)
+    bits = z.view(torch.int32 if z.dtype == torch.float32 else torch.int64)
     lead = bits >> (bits.element_size() * 8 - _COARSE_BITS)  # signed leading bits
-    # As in _ordered_bits: flip the magnitude bits of non-negative values, then read unsigned.
-    lead ^= (lead >> (_COARSE_BITS - 1)).bitwise_not_().bitwise_and_((1 << _COARSE_BITS - 1) - 1)
-    lead &= (1 << _COARSE_BITS) - 1
+    # Float order as unsigned integers: set the sign bit of non-negative values, flip all bits
+    # of negative ones (whose magnitude grows as the value falls).
+    lead ^= (lead >> (_COARSE_BITS - 1)).bitwise_or_(1 << (_COARSE_BITS - 1))
     return lead.to(torch.int32)
 
 

@@ -82,7 +82,8 @@ def as_images(
     if mask is not None:
         valid &= mask.to(torch.bool)
     conf = confidence.reshape(-1)
-    if bool(torch.isnan(conf).any()) and bool((torch.isnan(conf) & valid.reshape(-1)).any()):
+    # a sum is NaN when any term is (or for inf - inf): a cheap screen before the exact check
+    if bool(conf.sum().isnan()) and bool((torch.isnan(conf) & valid.reshape(-1)).any()):
         raise ValueError("confidence contains NaN at valid pixels")
     rows = torch.arange(num_images, dtype=torch.int32, device=conf.device).view(-1, 1)
     image = torch.where(valid.view(num_images, -1), rows, num_images).view(-1)
