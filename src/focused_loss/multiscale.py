@@ -48,8 +48,9 @@ def downsample_target(
 
     Shape:
         - target: :math:`(B, C, H, W)`; mask: broadcastable to it.
-        - output: target :math:`(B, C, h, w)` and mask :math:`(B, C', h, w)` with :math:`C'` the
-          mask's channel count (bool if ``mask`` is bool or ``None``).
+        - output: target and mask, both :math:`(B, C, h, w)`; the mask is bool if ``mask`` is
+          bool or ``None``, else float weights. Validity is per channel, since a target channel
+          may be non-finite on its own.
 
     Example:
         >>> import torch
