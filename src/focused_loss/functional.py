@@ -327,8 +327,9 @@ class _KernelSpec:
 
 
 # On CPU the elementwise chain runs over chunks of this many elements: each chunk's temporaries
-# stay in cache and are recycled by the allocator, which is several times faster than streaming
-# a dozen full-size temporaries through memory. Other devices run in one chunk.
+# stay in cache and are recycled by the allocator instead of streaming a dozen full-size
+# temporaries through memory (about twice as fast single-threaded at 8x384x768, see
+# benchmarks/bench_loss.py). Other devices run in one chunk.
 _CPU_CHUNK = 1 << 18
 
 
