@@ -220,16 +220,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = commands.add_parser(
         "demo", help="train and compare the baseline and focused models on synthetic data",
-        description="On a CPU and without any data: train the L1 baseline and the focused "
-                    "loss with gamma = 0 and gamma = 1 on FlyingShapes, evaluate the three on "
+        description="On a CPU and without any data: pretrain an L1 baseline on FlyingShapes, "
+                    "fine-tune from it the baseline and the focused loss with gamma = 0 and "
+                    "gamma = 1 (as the paper fine-tunes DispFullNet), evaluate the three on "
                     "held-out scenes and write report.md (table, ROC plot, panels) and "
                     "metrics.json. About 15 minutes on 2 cores; --quick about 2.")
     p.add_argument("--out", default="runs/demo", metavar="DIR",
                    help="output folder (default runs/demo)")
     p.add_argument("--quick", action="store_true", help="a smaller budget (about 2 minutes)")
     p.add_argument("--iterations", type=int, metavar="N",
-                   help="training steps per model instead of the budget's (small values are for "
-                        "smoke tests)")
+                   help="steps of the baseline pretraining and of each model's fine-tuning "
+                        "instead of the budget's (small values are for smoke tests)")
     p.add_argument("--test-images", type=int, metavar="N",
                    help="held-out scenes to evaluate instead of the budget's")
     _common(p)
@@ -247,7 +248,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gamma", type=float, action="append", metavar="G",
                    help="gamma of the grid (repeatable; default 0 0.5 1 2 5)")
     p.add_argument("--iterations", type=int, metavar="N",
-                   help="training steps per model instead of the preset's")
+                   help="training steps per model instead of the preset's (cpu: also those of "
+                        "the baseline pretraining)")
     _common(p)
     p.set_defaults(func=_reproduce)
     return parser

@@ -15,7 +15,7 @@ from pathlib import Path
 from focused_stereo.config import load_config
 from focused_stereo.evaluate import build_test_set, evaluate
 from focused_stereo.report import format_table
-from focused_stereo.reproduce import CPU_BUDGETS, ablation_grid, train_grid
+from focused_stereo.reproduce import CPU_BUDGETS, ablation_grid, pretrain_baseline, train_grid
 
 __all__ = ["DEMO_GAMMAS", "run_demo"]
 
@@ -33,11 +33,14 @@ def run_demo(
 ) -> dict:
     """Runs the demo into ``out_dir`` and prints the table; returns the metrics.
 
+    An L1 baseline is pretrained first and the three models are fine-tuned from it (see
+    :class:`~focused_stereo.reproduce.CpuBudget`).
+
     Args:
         out_dir: output folder; training runs go to ``out_dir/runs/<budget>/``.
         quick: the small budget (about 2 minutes on 2 cores) instead of the default (about 15).
-        iterations: training steps per model instead of the budget's (small values give a
-            smoke test of the whole pipeline, not a meaningful comparison).
+        iterations: steps of the pretraining and of each fine-tuning instead of the budget's
+            (small values give a smoke test of the pipeline, not a meaningful comparison).
         test_images: held-out scenes to evaluate instead of the budget's.
         device: ``"auto"``, ``"cpu"``, ``"cuda"``...
         progress: show progress bars.
@@ -47,18 +50,28 @@ def run_demo(
     if iterations is not None or test_images is not None:
         budget_name += f"-{iterations or budget.iterations}steps"
     out_dir = Path(out_dir)
-    overrides = budget.overrides(iterations=iterations, test_images=test_images, device=device)
-    runs = ablation_grid(DEMO_GAMMAS)
+    runs_dir = out_dir / "runs" / budget_name
     start = time.perf_counter()
-    checkpoints, seconds = train_grid("cpu-small", runs, out_dir / "runs" / budget_name,
-                                      overrides=overrides, progress=progress)
+    pretrained, pretrain_seconds = pretrain_baseline(
+        "cpu-small", runs_dir,
+        overrides=budget.overrides(iterations=iterations, test_images=test_images,
+                                   device=device, pretrain=True),
+        progress=progress)
+    overrides = [*budget.overrides(iterations=iterations, test_images=test_images,
+                                   device=device), f"train.init_from={pretrained}"]
+    runs = ablation_grid(DEMO_GAMMAS)
+    checkpoints, seconds = train_grid("cpu-small", runs, runs_dir, overrides=overrides,
+                                      progress=progress)
     cfg = load_config("cpu-small", overrides=overrides)
     baseline = runs[0].name
-    steps = cfg.train.iterations
+    pretrain_steps = iterations if iterations is not None else budget.pretrain_iterations
     notes = (
-        f"Budget '{budget_name}': {steps} steps of batch {cfg.train.batch_size} per model on "
-        f"{cfg.data.size[0]}x{cfg.data.size[1]} FlyingShapes scenes, DispFullNet width "
-        f"{cfg.model.width:g}; training took "
+        f"Budget '{budget_name}': an L1 baseline pretrained for {pretrain_steps} steps "
+        f"({pretrain_seconds:.0f} s), then each model fine-tuned from it for "
+        f"{cfg.train.iterations} steps (as the paper fine-tunes from a trained DispFullNet), "
+        f"batch {cfg.train.batch_size}, {cfg.data.size[0]}x{cfg.data.size[1]} FlyingShapes "
+        f"scenes (disparity up to {cfg.data.max_disparity:g} px), DispFullNet width "
+        f"{cfg.model.width:g}; fine-tuning took "
         + ", ".join(f"{name} {s:.0f} s" for name, s in seconds.items()) + ".",
         "'+ LRC' rows: the same model's disparity with the left-right-consistency confidence "
         "(classical comparison). '+ ensemble' rows: the 15 % least-confident pixels of each "

@@ -6,7 +6,8 @@ evaluated together into one table in the layout of the paper's Table 1.
 * ``paper``: the paper's setup (preset ``paper-flyingthings3d``: full DispFullNet, 768x384
   crops, batch 8, 170k iterations, tested at 960x576 on the FlyingThings3D test split). It needs
   the dataset (``--root``) and a CUDA GPU.
-* ``cpu``: the same grid on FlyingShapes with the demo's CPU budget (preset ``cpu-small``).
+* ``cpu``: the same grid on FlyingShapes with the demo's CPU budget (preset ``cpu-small``),
+  fine-tuned from a pretrained L1 baseline as the paper's models were (see :class:`CpuBudget`).
 
 Runs go into ``out/runs/<entry>``; an interrupted grid continues where it stopped (finished runs
 are resumed, which trains no further, and their checkpoints are reused).
@@ -35,6 +36,7 @@ __all__ = [
     "CpuBudget",
     "GridRun",
     "ablation_grid",
+    "pretrain_baseline",
     "run_reproduce",
     "train_grid",
 ]
@@ -66,10 +68,15 @@ def ablation_grid(gammas: Sequence[float] = PAPER_GAMMAS) -> list[GridRun]:
 class CpuBudget:
     """What a CPU run of the grid trains and tests: FlyingShapes scenes and a narrow network.
 
-    The learning-rate drops and the shift of the multi-scale weights to the finest scale happen
-    at fixed fractions of ``iterations`` (60 % and 85 %), like the paper's schedule does.
+    As in the paper, whose focused models are fine-tuned from a trained DispFullNet, a baseline
+    is first trained with L1 for ``pretrain_iterations``; then every model of the grid (the
+    baseline included, so that all get the same number of steps) is fine-tuned from it for
+    ``iterations``. In each phase the learning rate halves at 60 % and 85 % of its steps and the
+    multi-scale weights move to the finest scale at 60 %. The two coarsest scales (1x2 and 2x4
+    cells at 64x128) get no weight.
     """
 
+    pretrain_iterations: int
     iterations: int
     batch_size: int
     size: tuple[int, int]
@@ -81,13 +88,14 @@ class CpuBudget:
     lr: float
 
     def overrides(self, *, iterations: int | None = None, test_images: int | None = None,
-                  device: str = "auto") -> list[str]:
-        steps = self.iterations if iterations is None else iterations
+                  device: str = "auto", pretrain: bool = False) -> list[str]:
+        """Config overrides of one phase; ``iterations`` replaces the phase's step count."""
+        if iterations is None:
+            iterations = self.pretrain_iterations if pretrain else self.iterations
         tests = self.test_images if test_images is None else test_images
-        late, later = max(1, round(0.6 * steps)), max(2, round(0.85 * steps))
-        schedule = [[0, [0.32, 0.16, 0.08, 0.04, 0.02, 0.01, 0.005]],
-                    [late, [1.0, 0.5, 0.25, 0.0, 0.0, 0.0, 0.0]],
-                    [later, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]]]
+        late, later = max(1, round(0.6 * iterations)), max(2, round(0.85 * iterations))
+        schedule = [[0, [1.0, 0.5, 0.25, 0.125, 0.0625, 0.0, 0.0]],
+                    [late, [1.0, 0.25, 0.0, 0.0, 0.0, 0.0, 0.0]]]
         height, width = self.size
         return [
             "data.dataset=flying-shapes",
@@ -102,7 +110,7 @@ class CpuBudget:
             f"optim.lr={self.lr}",
             f"optim.milestones=[{late}, {later}]",
             f"loss.weight_schedule={schedule}",
-            f"train.iterations={steps}",
+            f"train.iterations={iterations}",
             f"train.batch_size={self.batch_size}",
             "train.val_every=0",
             "train.ckpt_every=0",
@@ -110,15 +118,30 @@ class CpuBudget:
         ]
 
 
-# Tuned on 2 CPU cores: see the measured wall times in the project's README / demo report.
+# Chosen on 2 shared CPU cores; the demo report states the wall times it measured.
 CPU_BUDGETS: dict[str, CpuBudget] = {
-    "default": CpuBudget(iterations=300, batch_size=8, size=(64, 128), width=0.25,
-                         max_displacement=8, max_disparity=16.0, train_scenes=4096,
+    "default": CpuBudget(pretrain_iterations=600, iterations=300, batch_size=8, size=(64, 128),
+                         width=0.25, max_displacement=12, max_disparity=40.0, train_scenes=8192,
                          test_images=32, lr=1e-3),
-    "quick": CpuBudget(iterations=40, batch_size=4, size=(64, 128), width=0.125,
-                       max_displacement=8, max_disparity=16.0, train_scenes=1024,
+    "quick": CpuBudget(pretrain_iterations=60, iterations=30, batch_size=8, size=(64, 128),
+                       width=0.25, max_displacement=12, max_disparity=40.0, train_scenes=1024,
                        test_images=8, lr=1e-3),
 }
+
+
+def pretrain_baseline(
+    preset: str, runs_dir: Path, *, overrides: Sequence[str] = (), progress: bool = True
+) -> tuple[Path, float]:
+    """Trains (or resumes) the L1 baseline the grid is fine-tuned from; returns its checkpoint
+    and the training wall time."""
+    cfg = load_config(preset, overrides=[*overrides, "loss.name=l1"])
+    run_dir = Path(runs_dir) / "pretrain"
+    resume = (run_dir / "checkpoints" / "last.pt").exists()
+    print(f"[pretraining] {'resuming' if resume else 'training'} the L1 baseline "
+          f"({cfg.train.iterations} steps) in {run_dir}", flush=True)
+    start = time.perf_counter()
+    result = train(cfg, run_dir, resume=resume, progress=progress)
+    return result.checkpoint, time.perf_counter() - start
 
 
 def train_grid(
@@ -192,8 +215,14 @@ def run_reproduce(
         config = "paper-flyingthings3d"
         dataset_name, resolution = "flyingthings3d", DEFAULT_RESOLUTIONS["flyingthings3d"]
     elif preset == "cpu":
-        overrides = CPU_BUDGETS["default"].overrides(iterations=iterations, device=device)
+        budget = CPU_BUDGETS["default"]
         config = "cpu-small"
+        pretrained, _ = pretrain_baseline(
+            config, out_dir / "runs",
+            overrides=budget.overrides(iterations=iterations, device=device, pretrain=True),
+            progress=progress)
+        overrides = [*budget.overrides(iterations=iterations, device=device),
+                     f"train.init_from={pretrained}"]
         dataset_name, resolution = "flying-shapes", None
     else:
         raise UserError(f"unknown reproduce preset '{preset}'; available: paper, cpu")
