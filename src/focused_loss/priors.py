@@ -131,7 +131,7 @@ class PowerPrior(Prior):
     def loss_terms(self, confidence, *, logits=None, complement=None, need_grad=True):
         if logits is None or complement is None:
             return super().loss_terms(confidence, logits=logits, need_grad=need_grad)
-        return _neg_log_sigmoid(logits).mul_(self.gamma), (
+        return _neg_log_sigmoid(logits, confidence, complement).mul_(self.gamma), (
             complement * -self.gamma if need_grad else None
         )
 
@@ -219,10 +219,12 @@ class BetaPrior(Prior):
         return f"BetaPrior(alpha={self.alpha}, beta={self.beta})"
 
 
-def _neg_log_sigmoid(logits: Tensor) -> Tensor:
-    """-log sigmoid(l) = log(1 + exp(-|l|)) - min(l, 0): exact for any finite l, and about three
-    times faster on CPU than logsigmoid, which also fills a buffer for its own backward."""
-    return torch.abs(logits).neg_().exp_().add_(1.0).log_().sub_(logits.clamp_max(0.0))
+def _neg_log_sigmoid(logits: Tensor, confidence: Tensor, complement: Tensor) -> Tensor:
+    """-log sigmoid(l) from l, c = sigmoid(l) and 1 - c = sigmoid(-l), as
+    max(-l, 0) - log(max(c, 1 - c)): the log's argument, sigmoid(|l|), lies in [1/2, 1], so this
+    is accurate for every finite l, and much cheaper on CPU than logsigmoid (which also fills a
+    buffer for its own backward)."""
+    return torch.maximum(confidence, complement).log_().sub_(logits.neg().clamp_min_(0.0)).neg_()
 
 
 _REGISTRY: Registry[Prior] = Registry("prior", Prior)
