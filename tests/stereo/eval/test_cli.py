@@ -280,3 +280,27 @@ def test_evaluation_under_two_processes_matches_one(runs, tmp_path):
         for key in ("epe", "bad1", "bad3", "d1_all", "auc_avr", "auc_opt", "ratio"):
             # One thread per process here, two in this process: convolutions round differently.
             assert two["models"][name][key] == pytest.approx(entry[key], rel=1e-6), key
+
+
+def test_failure_during_evaluation_leaves_earlier_outputs(runs, tmp_path):
+    from focused_stereo.evaluate import evaluate
+
+    class Broken(torch.utils.data.Dataset):
+        def __init__(self):
+            self.data = FlyingShapes("test", length=2, size=(32, 64), max_disparity=8)
+
+        def __len__(self):
+            return 2
+
+        def __getitem__(self, index):
+            if index == 1:
+                raise FileNotFoundError("pair 1 vanished")
+            return self.data[index]
+
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "report.md").write_text("earlier report")
+    with pytest.raises(FileNotFoundError, match="vanished"):
+        evaluate({"m": _checkpoint(runs, "focused")}, Broken(), out_dir=out, progress=False)
+    assert sorted(p.name for p in out.iterdir()) == ["report.md"]
+    assert (out / "report.md").read_text() == "earlier report"
