@@ -254,3 +254,13 @@ def test_nan_confidence_at_invalid_pixels_is_ignored():
     mask = torch.tensor([True, False, True])
     torch.testing.assert_close(roc_curve(conf, error, mask=mask, densities=[0.5, 1.0]),
                                torch.tensor([0.0, 0.5], dtype=torch.float64))
+
+
+def test_layout_and_autograd_do_not_matter(reference):
+    conf, error, mask = tied_data(9, n=4800)
+    # non-contiguous (transposed) views, and a confidence that requires grad
+    strided = [t.view(4, 40, 30).transpose(1, 2) for t in (conf, error, mask)]
+    want = reference.roc(*strided[:2], GRID, "average", mask=strided[2])
+    got = roc_curve(strided[0].requires_grad_(), strided[1], mask=strided[2])
+    np.testing.assert_allclose(got.numpy(), want, rtol=0, atol=1e-12)
+    assert not got.requires_grad

@@ -77,6 +77,7 @@ def as_images(
         raise ValueError("confidence and error are empty")
     if confidence.is_complex() or error.is_complex():
         raise ValueError("confidence and error must be real")
+    confidence, error = confidence.detach(), error.detach()  # metrics carry no gradient
     num_images = confidence.shape[0] if per_image and confidence.ndim >= 3 else 1
     valid = error.abs() < math.inf  # false for inf and NaN
     if mask is not None:
@@ -86,7 +87,7 @@ def as_images(
     if bool(conf.sum().isnan()) and bool((torch.isnan(conf) & valid.reshape(-1)).any()):
         raise ValueError("confidence contains NaN at valid pixels")
     rows = torch.arange(num_images, dtype=torch.int32, device=conf.device).view(-1, 1)
-    image = torch.where(valid.view(num_images, -1), rows, num_images).view(-1)
+    image = torch.where(valid.reshape(num_images, -1), rows, num_images).view(-1)
     return conf, error.reshape(-1), image, num_images
 
 
