@@ -68,7 +68,8 @@ def numpy_auc(conf: np.ndarray, error: np.ndarray, valid: np.ndarray,
     end = np.searchsorted(ordered, cut, side="right")
     group = cum_wrong[end] - cum_wrong[start]
     rates = (cum_wrong[start] + (ranks - start) * group / (end - start)) / ranks
-    return float(np.trapezoid(rates, densities)), float(cum_wrong[-1] / total)
+    area = np.sum((rates[1:] + rates[:-1]) / 2 * np.diff(densities))  # trapezoid rule
+    return float(area), float(cum_wrong[-1] / total)
 
 
 class Clock:

@@ -213,7 +213,8 @@ def test_ause_sign_and_value(reference):
     value = float(ause(conf, error, mask=mask))
     gap = reference.sparsification(conf, error, grid.tolist(), mask=mask) - \
         reference.sparsification(-error, error, grid.tolist(), mask=mask)
-    assert value == pytest.approx(float(np.trapezoid(gap, grid.numpy())), rel=1e-10)
+    by_hand = float(np.sum((gap[1:] + gap[:-1]) / 2 * np.diff(grid.numpy())))
+    assert value == pytest.approx(by_hand, rel=1e-10)
     assert value > 0
     assert float(ause(-error, error, mask=mask)) == pytest.approx(0.0, abs=1e-12)
     mean_error = float(error[mask].double().mean())
