@@ -91,6 +91,10 @@ def run_demo(
     )
     print()
     print(format_table(metrics["models"]), end="")
+    for name, entry in metrics["models"].items():
+        if entry["auc_avr"] is not None:
+            print(f"{name}: AUC_avr {entry['auc_avr']:.4f} (uninformative confidence: "
+                  f"{entry['auc_random']:.4f}, optimal: {entry['auc_opt']:.4f})")
     print(f"wrote {out_dir / 'report.md'} (table, ROC plot, panels) and "
           f"{out_dir / 'metrics.json'} in {time.perf_counter() - start:.0f} s")
     return metrics

@@ -113,11 +113,19 @@ def write_report(
             f"the valid ground-truth pixels at the ground truth's resolution; AUC_avr is the "
             f"mean of per-image AUCs of the confidence ROC with theta = "
             f"{conventions.get('roc_threshold', '?')} px, AUC_opt the mean of per-image optimal "
-            f"AUCs and ratio = AUC_opt / AUC_avr (higher is better, at most 1). "
+            f"AUCs and ratio = AUC_opt / AUC_avr (higher is better, at most 1); a confidence "
+            f"that carries no information has AUC_avr = the mean per-image error rate "
+            f"(`auc_random` in metrics.json). "
             f"D1: |d - d_gt| > 3 px and > 5 % of d_gt."
         )
         lines.append("")
     lines.append(format_table(metrics["models"]))
+    against = [f"{name} {entry['auc_avr']:.4f} vs {entry['auc_random']:.4f}"
+               for name, entry in metrics["models"].items()
+               if entry.get("auc_avr") is not None and entry.get("auc_random") is not None]
+    if against:
+        lines += ["AUC_avr against that of an uninformative confidence: " + "; ".join(against)
+                  + ".", ""]
     for note in notes:
         lines += [note, ""]
     if roc_image:
