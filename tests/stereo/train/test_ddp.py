@@ -1,13 +1,13 @@
 """Two gloo processes under torchrun train the same model as one process with their global batch.
 
 What is compared: the weights after 3 steps of (a) ``torchrun --nproc_per_node=2`` with
-``train.batch_size=2`` and (b) one process with ``train.batch_size=4``. The data order makes the
-two processes' batches at each step the halves of the single process's batch, and the loss
-normalisation (``rank_weights``) makes DDP's gradient average the global-batch mean gradient
-even though the halves have different numbers of valid pixels (``data.holdout`` is not used;
-the crop keeps every pixel valid, so unequal counts are exercised by the unit test of
-``rank_weights`` in test_train.py). The results agree up to floating-point summation order,
-not bit for bit.
+``train.batch_size=2`` and (b) one process with ``train.batch_size=4``, on a small tree in the
+KITTI 2015 layout whose sparse ground truth gives every sample, and so each process's half of a
+batch, a different number of valid pixels. The data order makes the two processes' batches the
+halves of the single process's batch, and the loss normalisation (``rank_weights``) makes DDP's
+gradient average the gradient of the global-batch mean; with a per-process mean instead, the
+sparser half would weigh as much as the denser one and the weights would differ. The results
+agree up to floating-point summation order, not bit for bit.
 """
 
 import json
@@ -16,10 +16,13 @@ import socket
 import subprocess
 import sys
 
+import numpy as np
 import torch
 from focused_stereo.checkpoint import read_checkpoint
 from focused_stereo.config import save_config
+from focused_stereo.io import write_kitti_disparity
 from focused_stereo.train import train
+from PIL import Image
 
 WORKER = """
 import sys
@@ -37,8 +40,33 @@ def free_port() -> int:
         return probe.getsockname()[1]
 
 
+def write_sparse_kitti(root, count: int, size=(64, 64)) -> None:
+    """Random pairs in the KITTI 2015 layout; sample i keeps a different share of valid pixels."""
+    rng = np.random.default_rng(0)
+    training = root / "training"
+    for folder in ("image_2", "image_3", "disp_occ_0"):
+        (training / folder).mkdir(parents=True)
+    for i in range(count):
+        name = f"{i:06d}_10.png"
+        for folder in ("image_2", "image_3"):
+            pixels = rng.integers(0, 256, (*size, 3), dtype=np.uint8)
+            Image.fromarray(pixels).save(training / folder / name)
+        disparity = torch.from_numpy(rng.uniform(1.0, 8.0, size).astype(np.float32))
+        valid = torch.from_numpy(rng.random(size) < 0.1 + 0.8 * i / count)
+        write_kitti_disparity(training / "disp_occ_0" / name, disparity, valid)
+
+
 def test_two_gloo_processes_match_one_process_on_the_global_batch(tiny_config, tmp_path):
-    common = ("data.length=8", "train.iterations=3", "train.ckpt_every=0", "loss.gamma=0.5")
+    write_sparse_kitti(tmp_path / "kitti", count=10)
+    common = (
+        "data.dataset=kitti2015",
+        f"data.root={tmp_path / 'kitti'}",
+        "data.train_split=training",
+        "data.holdout=2",  # 8 training pairs: 2 global batches of 4 per epoch
+        "train.iterations=3",
+        "train.ckpt_every=0",
+        "loss.gamma=0.5",
+    )
     single = train(tiny_config(*common, "train.batch_size=4"), tmp_path / "single", progress=False)
 
     config_path = tmp_path / "ddp.yaml"
@@ -67,11 +95,9 @@ def test_two_gloo_processes_match_one_process_on_the_global_batch(tiny_config, t
     assert ddp_state["data"]["world_size"] == 2
     for key, value in single_state["model"].items():
         torch.testing.assert_close(ddp_state["model"][key], value, rtol=1e-4, atol=1e-6, msg=key)
-    # Validation is split across the two processes (one image each) and merged.
+    # Validation is split across the two processes (one held-out pair each) and merged.
     for key, value in single_state["metrics"].items():
         assert abs(ddp_state["metrics"][key] - value) <= 1e-4 * max(1.0, abs(value)), key
     # Rank 0 alone logs: one record per step.
-    records = [
-        json.loads(line) for line in (tmp_path / "ddp" / "log.jsonl").read_text().splitlines()
-    ]
-    assert [r["step"] for r in records if r["kind"] == "train"] == [1, 2, 3]
+    log = (tmp_path / "ddp" / "log.jsonl").read_text().splitlines()
+    assert [r["step"] for r in map(json.loads, log) if r["kind"] == "train"] == [1, 2, 3]
