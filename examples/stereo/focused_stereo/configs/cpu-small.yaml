@@ -1,8 +1,8 @@
 # A laptop-sized run of the paper's experiment on FlyingShapes (procedural scenes, no download):
-# a narrow DispFullNet trained for a few minutes on 2 CPU cores (1000 steps took 521 s on one
-# thread of a shared 2-core machine). It is a short run, not a converged model: measured at
-# 1000 steps, the validation EPE (1.86 px) was still that of predicting the mean disparity
-# (1.87 px). Used by `focused-stereo demo` with its own budget overrides.
+# a narrow DispFullNet trained for a few minutes on 2 CPU cores (1000 steps took 235-521 s on
+# one thread of a 2-core machine that other jobs shared). It is a short run, not a converged
+# model: measured at 1000 steps, the validation EPE (1.86 px) was still that of predicting the
+# mean disparity (1.87 px). Used by `focused-stereo demo` with its own budget overrides.
 data:
   dataset: flying-shapes
   train_split: train
