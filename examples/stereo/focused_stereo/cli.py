@@ -136,10 +136,16 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 
 # -- parser ----------------------------------------------------------------------------------
-def _common(parser: argparse.ArgumentParser, *, device: bool = True) -> None:
+def _common(parser: argparse.ArgumentParser, *, device: bool = True,
+            threads: int | None = None) -> None:
     if device:
         parser.add_argument("--device", default="auto",
                             help="auto (CUDA when available), cpu, cuda or cuda:N (default: auto)")
+    default = "PyTorch's choice" if threads is None else str(threads)
+    parser.add_argument("--threads", type=int, default=threads, metavar="N",
+                        help=f"CPU threads of PyTorch's operators (default: {default}); the small "
+                             "networks of the CPU runs gain little from more, and lose a lot when "
+                             "other processes compete for the cores")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
 
 
@@ -233,7 +239,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "instead of the budget's (small values are for smoke tests)")
     p.add_argument("--test-images", type=int, metavar="N",
                    help="held-out scenes to evaluate instead of the budget's")
-    _common(p)
+    _common(p, threads=1)
     p.set_defaults(func=_demo)
 
     p = commands.add_parser(
@@ -257,8 +263,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Runs the command line; returns the exit code (2 for bad input)."""
+    import torch
+
     parser = build_parser()
     args = parser.parse_args(argv)
+    threads = torch.get_num_threads()
+    if args.threads is not None:
+        if args.threads < 1:
+            parser.error(f"--threads must be >= 1, got {args.threads}")
+        torch.set_num_threads(args.threads)
     try:
         return args.func(args)
     except (UserError, FileNotFoundError) as error:
@@ -267,3 +280,5 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"focused-stereo {args.command}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        torch.set_num_threads(threads)  # main() may be called in-process (tests, notebooks)

@@ -71,9 +71,9 @@ class CpuBudget:
     As in the paper, whose focused models are fine-tuned from a trained DispFullNet, a baseline
     is first trained with L1 for ``pretrain_iterations``; then every model of the grid (the
     baseline included, so that all get the same number of steps) is fine-tuned from it for
-    ``iterations``. In each phase the learning rate halves at 60 % and 85 % of its steps and the
-    multi-scale weights move to the finest scale at 60 %. The two coarsest scales (1x2 and 2x4
-    cells at 64x128) get no weight.
+    ``iterations`` at ``finetune_lr``. In each phase the learning rate halves at 60 % and 85 % of
+    its steps and the multi-scale weights move to the finest scale at 60 %. The two coarsest
+    scales (1x2 and 2x4 cells at 64x128) get no weight.
     """
 
     pretrain_iterations: int
@@ -86,6 +86,7 @@ class CpuBudget:
     train_scenes: int
     test_images: int
     lr: float
+    finetune_lr: float
 
     def overrides(self, *, iterations: int | None = None, test_images: int | None = None,
                   device: str = "auto", pretrain: bool = False) -> list[str]:
@@ -107,25 +108,26 @@ class CpuBudget:
             f"data.max_disparity={self.max_disparity}",
             f"model.width={self.width}",
             f"model.max_displacement={self.max_displacement}",
-            f"optim.lr={self.lr}",
+            f"optim.lr={self.lr if pretrain else self.finetune_lr}",
             f"optim.milestones=[{late}, {later}]",
             f"loss.weight_schedule={schedule}",
             f"train.iterations={iterations}",
             f"train.batch_size={self.batch_size}",
             "train.val_every=0",
             "train.ckpt_every=0",
+            "train.workers=0",  # rendering a scene costs less than a worker process's overhead
             f"train.device={device}",
         ]
 
 
 # Chosen on 2 shared CPU cores; the demo report states the wall times it measured.
 CPU_BUDGETS: dict[str, CpuBudget] = {
-    "default": CpuBudget(pretrain_iterations=600, iterations=300, batch_size=8, size=(64, 128),
-                         width=0.25, max_displacement=12, max_disparity=40.0, train_scenes=8192,
-                         test_images=32, lr=1e-3),
-    "quick": CpuBudget(pretrain_iterations=60, iterations=30, batch_size=8, size=(64, 128),
-                       width=0.25, max_displacement=12, max_disparity=40.0, train_scenes=1024,
-                       test_images=8, lr=1e-3),
+    "default": CpuBudget(pretrain_iterations=1500, iterations=500, batch_size=8, size=(64, 128),
+                         width=0.25, max_displacement=12, max_disparity=40.0, train_scenes=16384,
+                         test_images=32, lr=1e-3, finetune_lr=5e-4),
+    "quick": CpuBudget(pretrain_iterations=150, iterations=50, batch_size=8, size=(64, 128),
+                       width=0.25, max_displacement=12, max_disparity=40.0, train_scenes=2048,
+                       test_images=8, lr=1e-3, finetune_lr=5e-4),
 }
 
 
