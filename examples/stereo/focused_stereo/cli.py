@@ -13,6 +13,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+import torch
+
 from focused_stereo.errors import UserError
 
 __all__ = ["build_parser", "main"]
@@ -263,8 +265,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Runs the command line; returns the exit code (2 for bad input)."""
-    import torch
-
     parser = build_parser()
     args = parser.parse_args(argv)
     threads = torch.get_num_threads()
