@@ -101,13 +101,16 @@ def build_test_set(name: str, root: Path | None, cfg: TrainConfig) -> Dataset:
     """The test split of dataset ``name`` (see :func:`available_test_sets`).
 
     Raises:
-        ConfigError: unknown name. DatasetError: no root where one is needed.
-        FileNotFoundError: a root without the dataset's layout (the message shows it).
+        ConfigError: unknown name. DatasetError: no root where one is needed, or files the
+        loader rejects. FileNotFoundError: a root without the dataset's layout.
     """
     if name not in _TEST_SETS:
         known = ", ".join(available_test_sets())
         raise ConfigError(f"unknown dataset '{name}'; available: {known}")
-    return _TEST_SETS[name](root, cfg)
+    try:
+        return _TEST_SETS[name](root, cfg)
+    except ValueError as error:  # the loaders' checks of what they found (missing files...)
+        raise DatasetError(f"dataset '{name}' at {root}: {error}") from None
 
 
 def describe_model(cfg: TrainConfig) -> dict:
@@ -215,6 +218,7 @@ def evaluate(
 
     Raises:
         CheckpointError: a missing, corrupt or mismatched checkpoint (before any evaluation).
+        DatasetError: a test pair that cannot be read (nothing in ``out_dir`` is replaced).
     """
     if not models:
         raise ConfigError("evaluate needs at least one checkpoint")
@@ -239,7 +243,7 @@ def evaluate(
         bar = tqdm(indices, desc="evaluate", unit="pair", disable=not progress or not ctx.is_main,
                    dynamic_ncols=True)
         for index in bar:
-            sample = dataset[index]
+            sample = _load(dataset, index, dataset_name)
             panel_rows = _evaluate_pair(sample, loaded, rows, baseline,
                                         resolution=resolution, fraction=ensemble_fraction,
                                         lrc=lrc, device=device)
@@ -260,6 +264,13 @@ def evaluate(
         if staging is not None:
             shutil.rmtree(staging, ignore_errors=True)
     return metrics
+
+
+def _load(dataset: Dataset, index: int, dataset_name: str) -> StereoSample:
+    try:
+        return dataset[index]
+    except ValueError as error:  # a malformed file: the loaders name it
+        raise DatasetError(f"dataset '{dataset_name}', pair {index}: {error}") from None
 
 
 def _staging_parent(out_dir: Path | None) -> Path:

@@ -304,3 +304,36 @@ def test_failure_during_evaluation_leaves_earlier_outputs(runs, tmp_path):
         evaluate({"m": _checkpoint(runs, "focused")}, Broken(), out_dir=out, progress=False)
     assert sorted(p.name for p in out.iterdir()) == ["report.md"]
     assert (out / "report.md").read_text() == "earlier report"
+
+
+def _kitti_tree(root, *, obj_maps=True):
+    from focused_stereo.io import write_kitti_disparity
+
+    data = FlyingShapes("test", length=2, size=(32, 64), max_disparity=8)
+    for folder in ("image_2", "image_3", "disp_occ_0", "obj_map"):
+        (root / "training" / folder).mkdir(parents=True)
+    for i, (left, right, disparity, *_) in enumerate(data):
+        name = f"{i:06d}_10.png"
+        for folder, image in (("image_2", left), ("image_3", right)):
+            array = (image.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
+            Image.fromarray(array).save(root / "training" / folder / name)
+        write_kitti_disparity(root / "training" / "disp_occ_0" / name, disparity.clamp(min=0.5))
+        if obj_maps or i == 0:
+            objects = (disparity[0] > disparity.median()).numpy().astype(np.uint8)
+            Image.fromarray(objects).save(root / "training" / "obj_map" / name)
+
+
+def test_kitti_layout_gives_d1_background_and_foreground(runs, tmp_path, capsys):
+    _kitti_tree(tmp_path / "kitti")
+    out = tmp_path / "o"
+    assert main(["evaluate", "--checkpoint", str(_checkpoint(runs, "focused")), "--dataset",
+                 "kitti2015", "--root", str(tmp_path / "kitti"), "--resolution", "native",
+                 "--panels", "0", "--out", str(out), "--no-progress"]) == 0
+    entry = next(iter(json.loads((out / "metrics.json").read_text())["models"].values()))
+    assert entry["d1_bg"] is not None and entry["d1_fg"] is not None
+    assert "| D1-all | D1-bg | D1-fg |" in (out / "report.md").read_text()
+    # A file missing from the tree is a one-line error too.
+    _kitti_tree(tmp_path / "broken", obj_maps=False)
+    assert main(["evaluate", "--checkpoint", str(_checkpoint(runs, "focused")), "--dataset",
+                 "kitti2015", "--root", str(tmp_path / "broken"), "--out", str(out)]) == 2
+    assert "obj_map" in _one_line_error(capsys, "evaluate")
