@@ -23,9 +23,11 @@ Implementation notes, shared by every loss here:
   that computes the gradients during the forward pass and saves only them: one full-size map per
   input that needs a gradient (prediction and confidence, so two for training). Its backward is a
   single multiplication. It is differentiable once: double backward (``create_graph=True``
-  followed by another backward) raises a ``RuntimeError``. On CPU the chain runs over chunks of
-  :math:`2^{18}` elements so that its temporaries stay in cache; elsewhere in one piece. Under
-  ``torch.no_grad()`` no gradient work is done.
+  followed by another backward) raises a ``RuntimeError``. In eager CPU execution the chain
+  runs over chunks of :math:`2^{16}` elements in a few reused scratch buffers that stay in cache;
+  on other devices, and under :func:`torch.compile` (which traces it once, as one graph), in one
+  piece. The paper's configuration (``LinearVariance`` with ``PowerPrior`` or ``UniformPrior``,
+  from logits) has a hand-fused closed form. Under ``torch.no_grad()`` no gradient work is done.
 * Computation runs in at least float32, also under :func:`torch.autocast`; gradients flow back in
   the inputs' dtypes.
 * Nothing here synchronises with the device unless ``validate_args=True``.
@@ -34,13 +36,13 @@ Implementation notes, shared by every loss here:
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
-from .priors import PowerPrior, Prior
+from .priors import PowerPrior, Prior, UniformPrior
 from .priors import resolve as resolve_prior
 from .variance import LinearVariance, VarianceMap
 from .variance import resolve as resolve_variance
@@ -293,44 +295,62 @@ def _focused(
     if mask is not None and mask.dtype != torch.bool:
         mask = mask.to(dtype)
     spec = _KernelSpec(
-        kind, variance_map, prior_obj, logits is not None, full, reduction, torch.is_grad_enabled()
+        kind=kind,
+        variance=variance_map,
+        prior=prior_obj,
+        from_logits=logits is not None,
+        constant=_constant_term(kind, prior_obj) if full else 0.0,
+        reduction=reduction,
+        grad_enabled=torch.is_grad_enabled(),
+        closed_form=_closed_form(variance_map, prior_obj) if logits is not None else None,
     )
     return _FusedFocusedLoss.apply(
         pred.to(dtype), target.to(dtype), None if source is None else source.to(dtype), mask, spec
     )
 
 
-class _KernelSpec:
-    """Static description of one fused loss evaluation."""
+class _KernelSpec(NamedTuple):
+    """Static description of one fused loss evaluation: plain values, so that a compiler sees
+    constants."""
 
-    __slots__ = ("kind", "variance", "prior", "from_logits", "full", "reduction", "grad_enabled")
-
-    def __init__(
-        self,
-        kind: str,
-        variance: VarianceMap,
-        prior: Prior,
-        from_logits: bool,
-        full: bool,
-        reduction: str,
-        grad_enabled: bool,
-    ) -> None:
-        self.kind = kind
-        self.variance = variance
-        self.prior = prior
-        self.from_logits = from_logits
-        self.full = full
-        self.reduction = reduction
-        # Function.forward always runs without grad mode, and needs_input_grad ignores
-        # torch.no_grad(), so the caller's grad mode is recorded to skip gradients in evaluation.
-        self.grad_enabled = grad_enabled
+    kind: str
+    variance: VarianceMap
+    prior: Prior
+    from_logits: bool
+    constant: float  # added to every valid element (``full=True``), else 0
+    reduction: str
+    # Function.forward always runs without grad mode, and needs_input_grad ignores
+    # torch.no_grad(), so the caller's grad mode is recorded to skip gradients in evaluation.
+    grad_enabled: bool
+    # (k, a, gamma) when the paper's linear map and power prior are evaluated in closed form.
+    closed_form: tuple[float, float, float] | None
 
 
-# On CPU the elementwise chain runs over chunks of this many elements: each chunk's temporaries
-# stay in cache and are recycled by the allocator instead of streaming a dozen full-size
-# temporaries through memory (about twice as fast single-threaded at 8x384x768, see
-# benchmarks/bench_loss.py). Other devices run in one chunk.
-_CPU_CHUNK = 1 << 18
+def _constant_term(kind: str, prior: Prior) -> float:
+    """What ``full=True`` adds per element: the likelihood's constant and the prior's log Z."""
+    if kind == _PLAIN_L1:
+        return 0.0
+    return (_HALF_LOG_2PI if kind == _L2 else _LOG_2) + prior.log_normalizer
+
+
+def _closed_form(variance: VarianceMap, prior: Prior) -> tuple[float, float, float] | None:
+    """(k, a, gamma) for ``LinearVariance`` with ``PowerPrior`` / ``UniformPrior``, else None.
+
+    The paper's configuration gets a hand-fused kernel; every other map or prior runs through its
+    ``loss_terms`` interface. Exact types, since a subclass may change the math.
+    """
+    if type(variance) is LinearVariance and type(prior) in (PowerPrior, UniformPrior):
+        return variance.k, variance.a, prior.gamma
+    return None
+
+
+# On CPU the elementwise chain runs over chunks of this many elements, in a few preallocated
+# scratch buffers that stay in cache: no op allocates (a fresh buffer costs more than the
+# arithmetic on it) and no full-size temporary streams through memory. Compiled code and other
+# devices run in one chunk: a compiler fuses the chain itself, and a loop would be unrolled and
+# guard on the size.
+_CPU_CHUNK = 1 << 16
+_SCRATCH_BUFFERS = 8
 
 
 def _flat(tensor: Tensor, shape: torch.Size) -> Tensor:
@@ -356,18 +376,29 @@ class _FusedFocusedLoss(torch.autograd.Function):
         flat_source = None if source is None else _flat(source, shape)
         flat_mask = None if mask is None else _flat(mask, shape)
         n = flat_pred.numel()
-        chunk = _CPU_CHUNK if pred.device.type == "cpu" else max(n, 1)
+        if pred.device.type == "cpu" and not torch.compiler.is_compiling():
+            parts = [slice(start, start + _CPU_CHUNK) for start in range(0, n, _CPU_CHUNK)]
+            scratch_size = min(n, _CPU_CHUNK)
+        else:
+            parts, scratch_size = [slice(None)], n
+        if spec.kind == _PLAIN_L1:
+            kernel = _plain_l1_chunk
+        elif spec.closed_form is not None:
+            kernel = _closed_form_chunk
+        else:
+            kernel = _generic_chunk
 
         like = flat_pred
+        scratch = [like.new_empty(scratch_size) for _ in range(_SCRATCH_BUFFERS)]
         per_element = torch.empty_like(like) if spec.reduction == "none" else None
         grad_pred = torch.empty_like(like) if need_pred else None
         grad_source = torch.empty_like(like) if need_source else None
-        total = torch.zeros((), dtype=like.dtype, device=like.device)
-        count = torch.zeros_like(total)  # the mean's denominator: total weight
+        total = like.new_zeros(())
+        count = like.new_zeros(())  # the mean's denominator: total weight
         with torch.autocast(device_type=pred.device.type, enabled=False):
-            for start in range(0, n, chunk):
-                part = slice(start, start + chunk)
-                loss, weight = _fused_chunk(
+            for part in parts:
+                size = flat_pred[part].numel()
+                loss, weight = kernel(
                     spec,
                     flat_pred[part],
                     flat_target[part],
@@ -375,12 +406,17 @@ class _FusedFocusedLoss(torch.autograd.Function):
                     None if flat_mask is None else flat_mask[part],
                     None if grad_pred is None else grad_pred[part],
                     None if grad_source is None else grad_source[part],
+                    [buffer[:size] for buffer in scratch],
                 )
                 if per_element is not None:
-                    per_element[part] = loss
+                    if spec.constant != 0.0:
+                        loss.add_(spec.constant)
+                    torch.mul(loss, weight, out=per_element[part])
                 else:
-                    total += loss.sum()
+                    total += torch.dot(loss, weight)
                     count += weight.sum()
+        if spec.constant != 0.0:
+            total += spec.constant * count
         inv_count = None
         if spec.reduction == "mean":
             # An empty mask gives 0 / 1 = 0 instead of 0 / 0, without a data-dependent branch.
@@ -410,34 +446,90 @@ class _FusedFocusedLoss(torch.autograd.Function):
         return g_pred, g_target, g_source, None, None
 
 
-def _weight(target: Tensor, mask: Tensor | None) -> Tensor:
-    """Float weight of a chunk: 0 where the target is NaN or +-inf, else the mask (1 if none)."""
-    # |y| < inf is False for NaN and +-inf; written straight into floats, it is several times
-    # cheaper than isfinite followed by a conversion.
-    weight = torch.lt(target.abs(), math.inf, out=torch.empty_like(target))
-    return weight if mask is None else weight.mul_(mask)
+# Chunk kernels. Each returns the unweighted per-element loss (without ``spec.constant``) and the
+# float weight, and writes the weighted gradients into the given outputs (None: not needed).
+# ``scratch`` holds buffers of the chunk's size that the kernel may overwrite; results may live
+# in them.
 
 
-def _fused_chunk(
-    spec: _KernelSpec,
-    pred: Tensor,
-    target: Tensor,
-    source: Tensor | None,
-    mask: Tensor | None,
-    grad_pred_out: Tensor | None,
-    grad_source_out: Tensor | None,
+def _diff_and_weight(
+    pred: Tensor, target: Tensor, mask: Tensor | None, diff_out: Tensor, weight_out: Tensor
 ) -> tuple[Tensor, Tensor]:
-    """Weighted per-element loss and weight of one chunk; writes the weighted gradients."""
-    weight = _weight(target, mask)
-    # Sanitise before any arithmetic: a NaN / inf target becomes 0, so its (zero-weight) loss and
-    # gradients are finite. A NaN prediction is left alone and shows in the loss.
-    diff = torch.sub(pred, torch.nan_to_num(target, nan=0.0, posinf=0.0, neginf=0.0))
+    """``f - y`` with NaN / inf targets replaced by 0, and the weight: 0 where the target is
+    NaN or +-inf, else the mask (1 if none)."""
+    # Sanitise before any arithmetic, so an invalid target's (zero-weight) loss and gradients
+    # are finite. A NaN prediction is left alone and shows in the loss.
+    if torch.compiler.is_compiling():
+        # The compiler fuses this into one loop, where the eager tricks below (a byte view of
+        # the mask, nan_to_num) would stop it from vectorising.
+        valid = target.abs() < math.inf  # False for NaN and +-inf
+        if mask is None:
+            weight = valid.to(pred.dtype)
+        elif mask.dtype == torch.bool:
+            weight = (valid & mask).to(pred.dtype)
+        else:
+            weight = torch.where(valid, mask, 0.0)
+        return pred - torch.where(valid, target, 0.0), weight
+    clean = torch.nan_to_num(target, nan=0.0, posinf=0.0, neginf=0.0, out=diff_out)
+    # The sanitised target differs from the target exactly at NaN and +-inf; comparing straight
+    # into floats is several times cheaper than isfinite and a conversion.
+    weight = torch.eq(clean, target, out=weight_out)
+    if mask is not None:
+        # Viewed as bytes, a bool mask multiplies several times faster than as bool.
+        weight.mul_(mask.view(torch.uint8) if mask.dtype == torch.bool else mask)
+    return torch.sub(pred, clean, out=clean), weight
 
-    if spec.kind == _PLAIN_L1:
-        if grad_pred_out is not None:
-            torch.mul(torch.sign(diff), weight, out=grad_pred_out)
-        return diff.abs_().mul_(weight), weight
 
+def _plain_l1_chunk(spec, pred, target, source, mask, grad_pred_out, grad_source_out, scratch):
+    diff, weight = _diff_and_weight(pred, target, mask, scratch[0], scratch[1])
+    loss = torch.abs(diff, out=scratch[2])
+    if grad_pred_out is not None:
+        torch.mul(diff.sign_(), weight, out=grad_pred_out)
+    return loss, weight
+
+
+def _closed_form_chunk(spec, pred, target, logits, mask, grad_pred_out, grad_logits_out, scratch):
+    r"""Linear map :math:`b = a - k c` and power prior, from logits, fused by hand.
+
+    With :math:`c = \sigma(\ell)`, :math:`H = |d| / b` (L1) or :math:`(d / b)^2` (L2):
+    :math:`\partial \ell_i / \partial \ell = (1 - c)\,\big(k c (H - 1) / b - \gamma\big)`.
+    """
+    k, a, gamma = spec.closed_form
+    diff, weight = _diff_and_weight(pred, target, mask, scratch[0], scratch[1])
+    c = torch.sigmoid(logits, out=scratch[2])
+    need_complement = gamma != 0.0 or grad_logits_out is not None
+    # 1 - c as sigmoid(-l): no cancellation near c = 1
+    complement = torch.neg(logits, out=scratch[3]).sigmoid_() if need_complement else None
+    b = torch.mul(c, -k, out=scratch[4]).add_(a)
+    inv_b = torch.reciprocal(b, out=scratch[5])
+    loss = b.log_()
+    if spec.kind == _L2:
+        scaled = torch.mul(diff, inv_b, out=scratch[6])  # d / b
+        if grad_pred_out is not None:  # d / b^2
+            torch.mul(scaled, inv_b, out=grad_pred_out).mul_(weight)
+        big_h = scaled.square_()
+        loss.add_(big_h, alpha=0.5)
+    else:
+        big_h = torch.abs(diff, out=scratch[6]).mul_(inv_b)
+        loss.add_(big_h)
+        if grad_pred_out is not None:  # sign(d) / b
+            torch.mul(diff.sign_(), inv_b, out=grad_pred_out).mul_(weight)
+    if gamma != 0.0:
+        # -log c = max(-l, 0) - log max(c, 1 - c): the log's argument lies in [1/2, 1], so this is
+        # accurate for every finite l, and several times cheaper than logsigmoid on CPU.
+        log_max = torch.maximum(c, complement, out=scratch[7]).log_()
+        loss.sub_(log_max, alpha=gamma)
+        loss.sub_(torch.clamp(logits, max=0.0, out=scratch[7]), alpha=gamma)
+    if grad_logits_out is not None:
+        grad = big_h.sub_(1.0).mul_(c)
+        grad = torch.addcmul(grad.new_full((), -gamma), grad, inv_b, value=k, out=grad)
+        torch.mul(grad, complement, out=grad_logits_out).mul_(weight)
+    return loss, weight
+
+
+def _generic_chunk(spec, pred, target, source, mask, grad_pred_out, grad_source_out, scratch):
+    """Any variance map and prior, through their ``loss_terms``."""
+    diff, weight = _diff_and_weight(pred, target, mask, scratch[0], scratch[1])
     squared = spec.kind == _L2
     if spec.from_logits:
         logits = source
@@ -462,8 +554,6 @@ def _fused_chunk(
 
     loss = data_term + log_b
     _add_(loss, prior_value)
-    if spec.full:
-        loss.add_((_HALF_LOG_2PI if squared else _LOG_2) + spec.prior.log_normalizer)
 
     if grad_pred_out is not None:
         # d/df = rho'(f - y) * scale, rho' = sign (L1) or 2 (f - y) (L2)
@@ -477,7 +567,7 @@ def _fused_chunk(
             grad_c.mul_(confidence).mul_(complement)  # dc/dl = c (1 - c)
         _add_(grad_c, prior_grad)
         torch.mul(grad_c, weight, out=grad_source_out)
-    return loss.mul_(weight), weight
+    return loss, weight
 
 
 def _add_(tensor: Tensor, value: Tensor | float) -> None:
