@@ -95,6 +95,33 @@ def test_matches_reference_composition(name, prior, vmap, reduction):
             torch.testing.assert_close(a, b)
 
 
+class _SubclassedPowerPrior(PowerPrior):
+    """PowerPrior's math in a subclass, which the kernel sends through the generic interface."""
+
+
+@pytest.mark.parametrize("name", LOSSES)
+@pytest.mark.parametrize("gamma", [0.0, 2.5])
+@pytest.mark.parametrize("reduction", ["mean", "none"])
+def test_closed_form_kernel_matches_generic_kernel(name, gamma, reduction):
+    # float32 over more than one CPU chunk, with extreme logits and float weights.
+    fn = LOSSES[name][0]
+    pred, target, logits, _ = _inputs(shape=(1, 1, 257, 260), dtype=torch.float32, seed=11)
+    with torch.no_grad():
+        logits.view(-1)[:6] = torch.tensor([-100.0, -40.0, -20.0, 20.0, 40.0, 100.0])
+    target.view(-1)[::101] = float("nan")
+    weight = torch.rand(pred.shape, generator=torch.Generator().manual_seed(4))
+    closed = UniformPrior() if gamma == 0.0 else PowerPrior(gamma)
+    results = [
+        fn(pred, target, logits=logits, mask=weight, variance=LinearVariance(3.0, 4.5),
+           prior=prior, reduction=reduction, full=True)
+        for prior in (closed, _SubclassedPowerPrior(gamma))
+    ]
+    torch.testing.assert_close(results[0], results[1])
+    grads = [torch.autograd.grad(r.sum(), (pred, logits)) for r in results]
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b)
+
+
 def test_chunked_path_matches_reference_across_chunk_boundaries():
     # More elements than one CPU chunk, and not a multiple of it.
     shape = (1, 1, 613, 701)

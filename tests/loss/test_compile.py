@@ -1,0 +1,102 @@
+"""torch.compile traces the losses once, as one graph, and the traced loss equals eager.
+
+The backend is ``CompileCounter``: it counts the captured frames and runs each graph as captured,
+without inductor, so these tests are fast and check exactly what Dynamo traced.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+from torch._dynamo.testing import CompileCounter
+
+from focused_loss import BetaPrior, FocusedL1, FocusedL2, MaskedL1, MultiScaleLoss
+
+
+@pytest.fixture(autouse=True)
+def _fresh_dynamo():
+    torch._dynamo.reset()
+    yield
+    torch._dynamo.reset()
+
+
+class _Head(nn.Module):
+    """A conv that predicts a value and a confidence logit per pixel, trained by ``loss``."""
+
+    def __init__(self, loss: nn.Module, *, confidence: bool = True, scales: int = 1) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(1, 2, 3, padding=1)
+        self.loss = loss
+        self.confidence = confidence
+        self.scales = scales
+
+    def forward(self, image, target, mask):
+        out = self.conv(image)
+        preds = [out[:, :1]]
+        logits = [out[:, 1:]]
+        for _ in range(1, self.scales):
+            preds.append(nn.functional.avg_pool2d(preds[-1], 2))
+            logits.append(nn.functional.avg_pool2d(logits[-1], 2))
+        if self.scales > 1:
+            return self.loss(preds, target, logits=logits if self.confidence else None, mask=mask)
+        if not self.confidence:
+            return self.loss(preds[0], target, mask=mask)
+        if isinstance(self.loss, FocusedL2):  # the probability path
+            return self.loss(preds[0], target, torch.sigmoid(logits[0]), mask=mask)
+        return self.loss(preds[0], target, logits=logits[0], mask=mask)
+
+
+def _batch(seed, shape=(2, 1, 16, 20)):
+    gen = torch.Generator().manual_seed(seed)
+    image = torch.randn(shape, generator=gen)
+    target = 4 * torch.randn(shape, generator=gen)
+    target.view(-1)[::7] = float("nan")
+    mask = torch.rand(shape, generator=gen) > 0.3
+    return image, target, mask
+
+
+CASES = {
+    "focused_l1_logits": lambda: _Head(FocusedL1()),
+    "focused_l1_none": lambda: _Head(FocusedL1(reduction="none")),
+    "focused_l2_confidence": lambda: _Head(FocusedL2(prior=BetaPrior(2.0, 3.0), full=True)),
+    "masked_l1": lambda: _Head(MaskedL1(), confidence=False),
+    "multiscale_focused": lambda: _Head(
+        MultiScaleLoss(FocusedL1(), weights=[1.0, 0.5, 0.25]), scales=3),
+    "multiscale_l1": lambda: _Head(
+        MultiScaleLoss(MaskedL1(), weights=[1.0, 0.5, 0.25]), confidence=False, scales=3),
+}
+
+
+def _loss_and_grads(model, batch):
+    model.zero_grad(set_to_none=True)
+    loss = model(*batch)
+    loss.sum().backward()
+    return loss.detach(), [p.grad.clone() for p in model.parameters()]
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_compiled_once_and_equal_to_eager(case):
+    model = CASES[case]()
+    counter = CompileCounter()
+    compiled = torch.compile(model, backend=counter, fullgraph=True)
+    for seed in range(2):
+        batch = _batch(seed)
+        got, got_grads = _loss_and_grads(compiled, batch)
+        want, want_grads = _loss_and_grads(model, batch)
+        torch.testing.assert_close(got, want)
+        for a, b in zip(got_grads, want_grads, strict=True):
+            torch.testing.assert_close(a, b)
+    assert counter.frame_count == 1
+
+
+def test_new_shapes_compile_at_most_once_more():
+    # After the first new shape Dynamo marks sizes dynamic; nothing in the loss may then
+    # specialise on the element count (as a chunk loop would), so a third shape reuses it.
+    model = CASES["focused_l1_logits"]()
+    counter = CompileCounter()
+    compiled = torch.compile(model, backend=counter)
+    for shape in [(2, 1, 16, 20), (2, 1, 24, 28), (2, 1, 12, 36)]:
+        batch = _batch(0, shape)
+        torch.testing.assert_close(compiled(*batch), model(*batch))
+    assert counter.frame_count <= 2
