@@ -24,7 +24,7 @@ Implementation notes, shared by every loss here:
   input that needs a gradient (prediction and confidence, so two for training). Its backward is a
   single multiplication. It is differentiable once: double backward (``create_graph=True``
   followed by another backward) raises a ``RuntimeError``. In eager CPU execution the chain
-  runs over chunks of :math:`2^{16}` elements in a few reused scratch buffers that stay in cache;
+  runs over chunks of :math:`2^{17}` elements in a few reused scratch buffers that stay in cache;
   on other devices, and under :func:`torch.compile` (which traces it once, as one graph), in one
   piece. The paper's configuration (``LinearVariance`` with ``PowerPrior`` or ``UniformPrior``,
   from logits) has a hand-fused closed form. Under ``torch.no_grad()`` no gradient work is done.
@@ -349,7 +349,7 @@ def _closed_form(variance: VarianceMap, prior: Prior) -> tuple[float, float, flo
 # arithmetic on it) and no full-size temporary streams through memory. Compiled code and other
 # devices run in one chunk: a compiler fuses the chain itself, and a loop would be unrolled and
 # guard on the size.
-_CPU_CHUNK = 1 << 16
+_CPU_CHUNK = 1 << 17
 _SCRATCH_BUFFERS = 8
 
 

@@ -103,9 +103,9 @@ class _SubclassedPowerPrior(PowerPrior):
 @pytest.mark.parametrize("gamma", [0.0, 2.5])
 @pytest.mark.parametrize("reduction", ["mean", "none"])
 def test_closed_form_kernel_matches_generic_kernel(name, gamma, reduction):
-    # float32 over more than one CPU chunk, with extreme logits and float weights.
+    # float32 over more than one CPU chunk (2^17 elements), with extreme logits and float weights.
     fn = LOSSES[name][0]
-    pred, target, logits, _ = _inputs(shape=(1, 1, 257, 260), dtype=torch.float32, seed=11)
+    pred, target, logits, _ = _inputs(shape=(1, 1, 363, 370), dtype=torch.float32, seed=11)
     with torch.no_grad():
         logits.view(-1)[:6] = torch.tensor([-100.0, -40.0, -20.0, 20.0, 40.0, 100.0])
     target.view(-1)[::101] = float("nan")
