@@ -460,15 +460,13 @@ def _diff_and_weight(
     # Sanitise before any arithmetic, so an invalid target's (zero-weight) loss and gradients
     # are finite. A NaN prediction is left alone and shows in the loss.
     if torch.compiler.is_compiling():
-        # The compiler fuses this into one loop, where the eager tricks below (a byte view of
-        # the mask, nan_to_num) would stop it from vectorising.
+        # The compiler fuses this into one loop. The eager tricks below (a byte view of the
+        # mask, nan_to_num), or a bool `&`, would stop inductor's CPU code from vectorising.
         valid = target.abs() < math.inf  # False for NaN and +-inf
         if mask is None:
             weight = valid.to(pred.dtype)
-        elif mask.dtype == torch.bool:
-            weight = (valid & mask).to(pred.dtype)
         else:
-            weight = torch.where(valid, mask, 0.0)
+            weight = torch.where(valid, mask.to(pred.dtype), 0.0)
         return pred - torch.where(valid, target, 0.0), weight
     clean = torch.nan_to_num(target, nan=0.0, posinf=0.0, neginf=0.0, out=diff_out)
     # The sanitised target differs from the target exactly at NaN and +-inf; comparing straight
