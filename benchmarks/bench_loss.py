@@ -1,12 +1,15 @@
 """Forward+backward time and memory saved for backward of FocusedL1 against baselines.
 
-Run: ``python benchmarks/bench_loss.py [--repeats N] [--shape B C H W]``. All losses run side by
-side in one process on the same inputs; ratios are relative to ``F.l1_loss`` (no mask).
+Run: ``python benchmarks/bench_loss.py [--repeats N] [--shape B C H W] [--threads T] [--compile]``.
+All losses run side by side in one process on the same inputs; ratios are relative to
+``F.l1_loss`` (no mask). ``--compile`` adds ``torch.compile(FocusedL1(...))`` (inductor) and
+reports its compile time separately.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import subprocess
 import time
@@ -42,13 +45,13 @@ def saved_bytes(fn) -> int:
     return sum(seen.values())
 
 
-def time_fwd_bwd(fn, leaves) -> float:
-    """Seconds of one forward + backward."""
+def time_fwd_bwd(fn, leaves) -> tuple[float, float]:
+    """Wall-clock and process CPU seconds of one forward + backward."""
     for leaf in leaves:
         leaf.grad = None
-    start = time.perf_counter()
+    wall, cpu = time.perf_counter(), time.process_time()
     fn().backward()
-    return time.perf_counter() - start
+    return time.perf_counter() - wall, time.process_time() - cpu
 
 
 def cpu_model() -> str:
@@ -67,6 +70,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--shape", type=int, nargs=4, default=(8, 1, 384, 768))
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    parser.add_argument("--compile", action="store_true",
+                        help="also time torch.compile(FocusedL1(...)) with inductor")
     args = parser.parse_args()
     if args.threads is not None:
         torch.set_num_threads(args.threads)
@@ -91,25 +96,45 @@ def main() -> None:
             lambda: naive_focused_l1(pred, target, logits, mask), [pred, logits]),
         "nn.GaussianNLLLoss (no mask)": (lambda: gaussian(pred, target, var), [pred, var]),
     }
+    compile_seconds = None
+    if args.compile:
+        compiled = torch.compile(
+            FocusedL1(variance=LinearVariance(k=4.0, a=5.0), prior=PowerPrior(gamma=1.0)))
+        compiled_case = (lambda: compiled(pred, target, logits=logits, mask=mask), [pred, logits])
+        # The first call traces and compiles; its time less a steady call is the compile time.
+        first, _ = time_fwd_bwd(*compiled_case)
+        steady = min(time_fwd_bwd(*compiled_case)[0] for _ in range(3))
+        compile_seconds = first - steady
+        cases["compiled FocusedL1 (logits, mask)"] = compiled_case
+
     map_bytes = pred.numel() * pred.element_size()
-    print(f"machine: {cpu_model()}, torch {torch.__version__}, "
-          f"{torch.get_num_threads()} threads, shape {shape} float32")
-    # Interleave the cases round by round so that load from other processes hits all alike;
-    # report the minimum (least disturbed) and the median.
-    times: dict[str, list[float]] = {name: [] for name in cases}
+    load_before = os.getloadavg()
+    # Interleave the cases round by round so that load from other processes hits all alike.
+    # Other processes only ever add time, so the minimum over rounds is the least disturbed
+    # measurement; process CPU time is less sensitive to preemption than wall time.
+    times: dict[str, list[tuple[float, float]]] = {name: [] for name in cases}
     for round_ in range(args.repeats + 1):
         for name, (fn, leaves) in cases.items():
-            seconds = time_fwd_bwd(fn, leaves)
+            measured = time_fwd_bwd(fn, leaves)
             if round_ > 0:  # round 0 warms up
-                times[name].append(seconds)
-    best = {name: min(ts) for name, ts in times.items()}
-    median = {name: sorted(ts)[len(ts) // 2] for name, ts in times.items()}
+                times[name].append(measured)
+    load_after = os.getloadavg()
+    wall = {name: min(w for w, _ in ts) for name, ts in times.items()}
+    cpu = {name: min(c for _, c in ts) for name, ts in times.items()}
+    median = {name: sorted(w for w, _ in ts)[len(ts) // 2] for name, ts in times.items()}
     base = next(iter(cases))
-    print(f"{'loss':32s} {'min ms':>8s} {'x l1':>6s} {'median ms':>10s} {'x l1':>6s} "
-          f"{'saved MB':>9s} {'maps':>5s}")
+
+    print(f"machine: {cpu_model()}, {os.cpu_count()} logical CPUs, torch {torch.__version__}, "
+          f"{torch.get_num_threads()} threads, shape {shape} float32, best of {args.repeats}")
+    print(f"load average (1 min) before/after: {load_before[0]:.2f} / {load_after[0]:.2f}")
+    if compile_seconds is not None:
+        print(f"torch.compile (inductor) first call minus a steady call: {compile_seconds:.1f} s")
+    print(f"{'loss':34s} {'wall ms':>8s} {'x l1':>6s} {'cpu ms':>8s} {'x l1':>6s} "
+          f"{'median ms':>10s} {'x l1':>6s} {'saved MB':>9s} {'maps':>5s}")
     for name, (fn, _) in cases.items():
         saved = saved_bytes(fn)
-        print(f"{name:32s} {best[name] * 1e3:8.2f} {best[name] / best[base]:6.2f} "
+        print(f"{name:34s} {wall[name] * 1e3:8.2f} {wall[name] / wall[base]:6.2f} "
+              f"{cpu[name] * 1e3:8.2f} {cpu[name] / cpu[base]:6.2f} "
               f"{median[name] * 1e3:10.2f} {median[name] / median[base]:6.2f} "
               f"{saved / 2**20:9.1f} {saved / map_bytes:5.2f}")
 
