@@ -120,14 +120,15 @@ class CpuBudget:
         ]
 
 
-# Chosen on 2 shared CPU cores; the demo report states the wall times it measured.
+# Measured on 2 shared CPU cores (one PyTorch thread): default 9.5 min, quick under 1.5 min, of
+# which evaluation takes a few seconds; every report states the training times it measured.
 CPU_BUDGETS: dict[str, CpuBudget] = {
     "default": CpuBudget(pretrain_iterations=1500, iterations=500, batch_size=8, size=(64, 128),
                          width=0.25, max_displacement=12, max_disparity=40.0, train_scenes=16384,
                          test_images=32, lr=1e-3, finetune_lr=5e-4),
-    "quick": CpuBudget(pretrain_iterations=150, iterations=50, batch_size=8, size=(64, 128),
-                       width=0.25, max_displacement=12, max_disparity=40.0, train_scenes=2048,
-                       test_images=8, lr=1e-3, finetune_lr=5e-4),
+    "quick": CpuBudget(pretrain_iterations=250, iterations=80, batch_size=8, size=(64, 128),
+                       width=0.25, max_displacement=12, max_disparity=40.0, train_scenes=4096,
+                       test_images=16, lr=1e-3, finetune_lr=5e-4),
 }
 
 
