@@ -131,9 +131,11 @@ def _reproduce(args: argparse.Namespace) -> int:
     from focused_stereo.reproduce import run_reproduce
 
     out = Path(args.out) if args.out else Path("runs") / f"reproduce-{args.preset}"
+    if args.threads is None and args.preset == "cpu":
+        torch.set_num_threads(1)  # as the demo: small networks, see --threads
     run_reproduce(args.preset, out, root=Path(args.root) if args.root else None,
-                  gammas=args.gamma, iterations=args.iterations, device=args.device,
-                  progress=_progress(args))
+                  gammas=args.gamma, iterations=args.iterations, test_images=args.test_images,
+                  device=args.device, progress=_progress(args))
     return 0
 
 
@@ -258,6 +260,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iterations", type=int, metavar="N",
                    help="training steps per model instead of the preset's (cpu: also those of "
                         "the baseline pretraining)")
+    p.add_argument("--test-images", type=int, metavar="N",
+                   help="test pairs to evaluate (default: the cpu budget's 32 scenes; all of "
+                        "the FlyingThings3D test split for paper)")
     _common(p)
     p.set_defaults(func=_reproduce)
     return parser

@@ -196,13 +196,15 @@ def run_reproduce(
     root: Path | None = None,
     gammas: Sequence[float] | None = None,
     iterations: int | None = None,
+    test_images: int | None = None,
     device: str = "auto",
     progress: bool = True,
 ) -> dict:
     """Trains and evaluates the grid of ``preset`` (``"paper"`` or ``"cpu"``) into ``out_dir``.
 
     Writes ``out_dir/metrics.json``, ``report.md``, ``roc.png``, ``panels/`` and prints the
-    table. Returns the metrics.
+    table. Returns the metrics. ``iterations`` and ``test_images`` replace the preset's step
+    counts and number of test pairs (for ``paper``: the first ``test_images`` test pairs).
 
     Raises:
         UserError: ``paper`` without ``root`` or without a GPU; an unknown preset.
@@ -222,10 +224,11 @@ def run_reproduce(
         config = "cpu-small"
         pretrained, _ = pretrain_baseline(
             config, out_dir / "runs",
-            overrides=budget.overrides(iterations=iterations, device=device, pretrain=True),
+            overrides=budget.overrides(iterations=iterations, test_images=test_images,
+                                       device=device, pretrain=True),
             progress=progress)
-        overrides = [*budget.overrides(iterations=iterations, device=device),
-                     f"train.init_from={pretrained}"]
+        overrides = [*budget.overrides(iterations=iterations, test_images=test_images,
+                                       device=device), f"train.init_from={pretrained}"]
         dataset_name, resolution = "flying-shapes", None
     else:
         raise UserError(f"unknown reproduce preset '{preset}'; available: paper, cpu")
@@ -235,9 +238,10 @@ def run_reproduce(
     dataset = build_test_set(dataset_name, root, cfg)
     notes = ["Training wall time per model: " + ", ".join(
         f"{name} {s / 60:.1f} min" for name, s in seconds.items()) + "."]
+    limit = test_images if preset == "paper" else None  # cpu: the budget's test split
     metrics = evaluate(checkpoints, dataset, dataset_name=dataset_name, resolution=resolution,
-                       device=device, out_dir=out_dir, progress=progress, notes=tuple(notes),
-                       title=f"Ablation over gamma ({preset} preset)")
+                       limit=limit, device=device, out_dir=out_dir, progress=progress,
+                       notes=tuple(notes), title=f"Ablation over gamma ({preset} preset)")
     print(format_table(metrics["models"]), end="")
     print(f"wrote {out_dir / 'report.md'} and {out_dir / 'metrics.json'}")
     return metrics

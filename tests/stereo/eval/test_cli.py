@@ -337,3 +337,16 @@ def test_kitti_layout_gives_d1_background_and_foreground(runs, tmp_path, capsys)
     assert main(["evaluate", "--checkpoint", str(_checkpoint(runs, "focused")), "--dataset",
                  "kitti2015", "--root", str(tmp_path / "broken"), "--out", str(out)]) == 2
     assert "obj_map" in _one_line_error(capsys, "evaluate")
+
+
+def test_reproduce_cpu_grid_table(tmp_path, capsys):
+    out = tmp_path / "grid"
+    assert main(["reproduce", "--preset", "cpu", "--iterations", "1", "--gamma", "0",
+                 "--gamma", "2", "--test-images", "2", "--out", str(out), "--no-progress",
+                 "--device", "cpu"]) == 0
+    assert "| focused γ=2 | 2 |" in capsys.readouterr().out
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert list(metrics["models"]) == ["baseline (L1)", "focused γ=0", "focused γ=2"]
+    assert metrics["num_images"] == 2
+    assert {p.name for p in (out / "runs").iterdir()} == {
+        "pretrain", "baseline", "focused-gamma0", "focused-gamma2"}
