@@ -50,6 +50,7 @@ __all__ = [
     "DEFAULT_RESOLUTIONS",
     "available_test_sets",
     "build_test_set",
+    "default_name",
     "describe_model",
     "evaluate",
 ]
