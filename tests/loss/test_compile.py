@@ -93,10 +93,11 @@ def test_compiled_once_and_equal_to_eager(case):
 def test_new_shapes_compile_at_most_once_more():
     # After the first new shape Dynamo marks sizes dynamic; nothing in the loss may then
     # specialise on the element count (as a chunk loop would), so a third shape reuses it.
+    # (MultiScaleLoss still recompiles per size: adaptive pooling specialises its output size.)
     model = CASES["focused_l1_logits"]()
     counter = CompileCounter()
     compiled = torch.compile(model, backend=counter)
-    for shape in [(2, 1, 16, 20), (2, 1, 24, 28), (2, 1, 12, 36)]:
+    for shape in [(2, 1, 16, 20), (2, 1, 24, 28), (2, 1, 32, 36)]:
         batch = _batch(0, shape)
         torch.testing.assert_close(compiled(*batch), model(*batch))
     assert counter.frame_count <= 2
