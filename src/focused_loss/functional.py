@@ -310,8 +310,8 @@ def _focused(
 
 
 class _KernelSpec(NamedTuple):
-    """Static description of one fused loss evaluation: plain values, so that a compiler sees
-    constants."""
+    """Static description of one fused loss evaluation; immutable, so that a compiler treats it
+    as a constant."""
 
     kind: str
     variance: VarianceMap
@@ -328,8 +328,6 @@ class _KernelSpec(NamedTuple):
 
 def _constant_term(kind: str, prior: Prior) -> float:
     """What ``full=True`` adds per element: the likelihood's constant and the prior's log Z."""
-    if kind == _PLAIN_L1:
-        return 0.0
     return (_HALF_LOG_2PI if kind == _L2 else _LOG_2) + prior.log_normalizer
 
 
@@ -345,8 +343,8 @@ def _closed_form(variance: VarianceMap, prior: Prior) -> tuple[float, float, flo
 
 
 # On CPU the elementwise chain runs over chunks of this many elements, in a few preallocated
-# scratch buffers that stay in cache: no op allocates (a fresh buffer costs more than the
-# arithmetic on it) and no full-size temporary streams through memory. Compiled code and other
+# scratch buffers that stay in cache: no op allocates its output and no full-size temporary
+# streams through memory. Compiled code and other
 # devices run in one chunk: a compiler fuses the chain itself, and a loop would be unrolled and
 # guard on the size.
 _CPU_CHUNK = 1 << 17
