@@ -344,9 +344,8 @@ def _closed_form(variance: VarianceMap, prior: Prior) -> tuple[float, float, flo
 
 # On CPU the elementwise chain runs over chunks of this many elements, in a few preallocated
 # scratch buffers that stay in cache: no op allocates its output and no full-size temporary
-# streams through memory. Compiled code and other
-# devices run in one chunk: a compiler fuses the chain itself, and a loop would be unrolled and
-# guard on the size.
+# streams through memory. Compiled code and other devices run in one chunk: a compiler fuses the
+# chain itself, and a loop would be unrolled and guard on the size.
 _CPU_CHUNK = 1 << 17
 _SCRATCH_BUFFERS = 8
 
