@@ -22,11 +22,13 @@ def downsample_target(
 ) -> tuple[Tensor, Tensor]:
     r"""Valid-only downsampling of a sparse target to ``size``.
 
-    The output grid is laid over the input as in :func:`torch.nn.functional.adaptive_avg_pool2d`:
-    output cell :math:`(i, j)` covers input rows :math:`\lfloor iH/h \rfloor` to
-    :math:`\lceil (i+1)H/h \rceil - 1` (likewise for columns), which for an exact divisor is the
-    plain :math:`H/h \times W/w` block and otherwise a block of :math:`\lfloor H/h \rfloor` or
-    :math:`\lceil H/h \rceil` rows. Within a cell
+    The coarse grid is the one of a network that pads its input at the bottom and right and then
+    halves the resolution :math:`s` times: when a power of two :math:`f = 2^s` gives
+    ``size == (ceil(H / f), ceil(W / f))``, output cell :math:`(i, j)` covers the block of input
+    rows :math:`[if, (i+1)f)` and columns :math:`[jf, (j+1)f)`, clipped to the image. (For
+    :math:`h \ge 2` or :math:`w \ge 2` that :math:`f` is unique; when both are 1 every choice
+    gives the same single cell.) Other sizes are laid over the input as in
+    :func:`torch.nn.functional.adaptive_avg_pool2d`. Within a cell
 
     .. math::
 
@@ -42,7 +44,8 @@ def downsample_target(
         target: full-resolution target.
         mask: bool mask or non-negative float weights broadcastable to ``target``, or ``None``.
         size: output ``(h, w)``.
-        divide_by_scale: divide the coarse target by the width ratio :math:`W / w`, for targets
+        divide_by_scale: divide the coarse target by the scale (:math:`f`, or the width ratio
+            :math:`W / w` on an adaptive grid), for targets
             measured in pixels of their own resolution. The default keeps the values, for models
             that predict disparity in input-resolution pixels at every scale.
 
@@ -74,15 +77,37 @@ def downsample_target(
         coarse_weight = weight
         coarse = clean
     else:
-        numerator = F.adaptive_avg_pool2d(clean * weight, size)
-        denominator = F.adaptive_avg_pool2d(weight, size)
+        factor = _padded_grid_factor(target.shape[-2:], size)
+        if factor is None:
+            numerator = F.adaptive_avg_pool2d(clean * weight, size)
+            denominator = F.adaptive_avg_pool2d(weight, size)
+            coarse_weight = F.adaptive_max_pool2d(weight, size)
+            scale = target.shape[-1] / size[1]
+        else:
+            # Zero-weight padding up to whole blocks, exactly like the network's own padding.
+            pad = (0, size[1] * factor - target.shape[-1], 0, size[0] * factor - target.shape[-2])
+            padded_weight = F.pad(weight, pad)
+            numerator = F.avg_pool2d(F.pad(clean * weight, pad), factor)
+            denominator = F.avg_pool2d(padded_weight, factor)
+            coarse_weight = F.max_pool2d(padded_weight, factor)
+            scale = factor
         coarse = numerator / torch.where(denominator > 0, denominator, 1.0)
-        coarse_weight = F.adaptive_max_pool2d(weight, size)
         if divide_by_scale:
-            coarse = coarse * (size[1] / target.shape[-1])
+            coarse = coarse / scale
     if mask is None or mask.dtype == torch.bool:
         return coarse, coarse_weight > 0
     return coarse, coarse_weight
+
+
+def _padded_grid_factor(full: Sequence[int], size: Sequence[int]) -> int | None:
+    """The power of two ``f`` with ``size == ceil(full / f)``, or ``None`` if there is none."""
+    height, width = full
+    factor = 1
+    while factor < 2 * max(height, width):
+        if -(-height // factor) == size[0] and -(-width // factor) == size[1]:
+            return factor
+        factor *= 2
+    return None
 
 
 class MultiScaleLoss(nn.Module):
@@ -94,9 +119,9 @@ class MultiScaleLoss(nn.Module):
 
     where :math:`f_s` and :math:`c_s` are the network's outputs at scale :math:`s` (finest first)
     and :math:`(y_s, m_s)` is the full-resolution target and mask downsampled to the spatial size
-    of :math:`f_s` by :func:`downsample_target` (valid pixels only; sizes need not divide the
-    full resolution). Coarse targets are **not** divided by the scale unless
-    ``divide_by_scale=True``.
+    of :math:`f_s` by :func:`downsample_target` (valid pixels only, on the grid of a network that
+    pads bottom and right; sizes need not divide the full resolution). Coarse targets are **not**
+    divided by the scale unless ``divide_by_scale=True``.
 
     Args:
         loss: any callable with the call ``(pred, target, confidence=None, *, logits=None,

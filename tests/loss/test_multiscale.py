@@ -66,11 +66,24 @@ def test_invalid_pixels_never_leak(seed, h, w):
     assert torch.all(coarse[~valid] == 0)
 
 
-def test_non_divisor_size_uses_adaptive_cells():
+def test_non_divisor_size_uses_the_padded_network_grid():
+    # A network that pads 100 x 70 to 128 x 128 and downsamples by 64 sees cells [0, 64) and
+    # [64, 100): rows 0-63 are 1 and rows 64-99 are 2, so each cell must be one value.
+    target = torch.ones(1, 1, 100, 70)
+    target[..., 64:, :] = 2.0
+    target[..., :, 64:] += 10.0
+    coarse, valid = downsample_target(target, None, (2, 2))
+    torch.testing.assert_close(coarse.view(2, 2), torch.tensor([[1.0, 11.0], [2.0, 12.0]]))
+    assert valid.all()
+    halved, _ = downsample_target(target, None, (2, 2), divide_by_scale=True)
+    torch.testing.assert_close(halved, coarse / 64)
+
+
+def test_size_off_every_power_of_two_grid_uses_adaptive_cells():
     target = torch.arange(10.0).view(1, 1, 1, 10)
-    coarse, valid = downsample_target(target, None, (1, 3))
-    # adaptive cells over 10 columns into 3: [0, 4), [3, 7), [6, 10)
-    torch.testing.assert_close(coarse.view(-1), torch.tensor([1.5, 4.5, 7.5]))
+    coarse, valid = downsample_target(target, None, (1, 6))  # ceil(10 / f) is never 6
+    # adaptive cells over 10 columns into 6: [0, 2), [1, 4), [3, 5), [5, 7), [6, 9), [8, 10)
+    torch.testing.assert_close(coarse.view(-1), torch.tensor([0.5, 2.0, 3.5, 5.5, 7.0, 8.5]))
     assert valid.all()
 
 
