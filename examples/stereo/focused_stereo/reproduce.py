@@ -120,8 +120,9 @@ class CpuBudget:
         ]
 
 
-# Measured on 2 shared CPU cores (one PyTorch thread): default 9.5 min, quick under 1.5 min, of
-# which evaluation takes a few seconds; every report states the training times it measured.
+# Wall times measured on 2 CPU cores with one PyTorch thread: default 8.0 min (9.5 min while other
+# processes shared the cores), quick 85 s. With lr 1e-3 held past ~1200 steps the pretraining was
+# seen to diverge to all-zero disparity, hence the early learning-rate drops of these schedules.
 CPU_BUDGETS: dict[str, CpuBudget] = {
     "default": CpuBudget(pretrain_iterations=1500, iterations=500, batch_size=8, size=(64, 128),
                          width=0.25, max_displacement=12, max_disparity=40.0, train_scenes=16384,
