@@ -120,11 +120,12 @@ class CpuBudget:
         ]
 
 
-# Wall times measured on 2 CPU cores with one PyTorch thread: default 8.0 min (9.5 min while other
-# processes shared the cores), quick 85 s. With lr 1e-3 held past ~1200 steps the pretraining was
-# seen to diverge to all-zero disparity, hence the early learning-rate drops of these schedules.
+# Wall times measured on 2 CPU cores with one PyTorch thread: default 9.3 min, quick 85 s (with
+# other processes sharing the cores, a default of 3000 steps instead of 3600 took 9.5 min). With
+# lr 1e-3 held past ~1200 steps the pretraining was seen to diverge to all-zero disparity, hence
+# the early learning-rate drops of these schedules.
 CPU_BUDGETS: dict[str, CpuBudget] = {
-    "default": CpuBudget(pretrain_iterations=1500, iterations=500, batch_size=8, size=(64, 128),
+    "default": CpuBudget(pretrain_iterations=1500, iterations=700, batch_size=8, size=(64, 128),
                          width=0.25, max_displacement=12, max_disparity=40.0, train_scenes=16384,
                          test_images=32, lr=1e-3, finetune_lr=5e-4),
     "quick": CpuBudget(pretrain_iterations=250, iterations=80, batch_size=8, size=(64, 128),
