@@ -234,10 +234,12 @@ def build_parser() -> argparse.ArgumentParser:
                     "fine-tune from it the baseline and the focused loss with gamma = 0 and "
                     "gamma = 1 (as the paper fine-tunes DispFullNet), evaluate the three on "
                     "held-out scenes and write report.md (table, ROC plot, panels) and "
-                    "metrics.json. About 15 minutes on 2 cores; --quick about 2.")
+                    "metrics.json. About 10 minutes on 2 cores; --quick under 2.")
     p.add_argument("--out", default="runs/demo", metavar="DIR",
                    help="output folder (default runs/demo)")
-    p.add_argument("--quick", action="store_true", help="a smaller budget (about 2 minutes)")
+    p.add_argument("--quick", action="store_true",
+                   help="a smaller budget (under 2 minutes; shows the pipeline, the models "
+                        "stay far from converged)")
     p.add_argument("--iterations", type=int, metavar="N",
                    help="steps of the baseline pretraining and of each model's fine-tuning "
                         "instead of the budget's (small values are for smoke tests)")
