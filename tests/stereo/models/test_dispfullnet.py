@@ -57,7 +57,37 @@ def test_train_output_shapes(h, w):
         expected = (2, 1, math.ceil(h / 2**s), math.ceil(w / 2**s))
         assert disparity.shape == expected
         assert logits.shape == expected
-        assert (disparity >= 0).all()
+
+
+def shifted_down(model, bias=-5.0):
+    """Push every scale's raw prediction below zero through the prediction heads' biases."""
+    with torch.no_grad():
+        for head in model.prediction_heads:
+            head.bias.fill_(bias)
+    return model
+
+
+def test_train_predictions_are_raw_and_keep_gradients_below_zero():
+    # A ReLU in training mode would give negative predictions zero gradient (a dead model).
+    model = shifted_down(tiny()).train()
+    out = model(*random_pair(2, 40, 60))
+    finest = out.disparities[0]
+    assert (finest < 0).any()
+    # Non-negative targets: the L1 gradient pulls the negative pixels up, and it reaches the head.
+    F.l1_loss(finest, torch.full_like(finest, 3.0)).backward()
+    bias_grad = model.prediction_heads[-1].bias.grad
+    assert bias_grad is not None and bias_grad.item() < 0
+
+
+def test_eval_disparity_is_clamped_at_zero():
+    model = shifted_down(tiny())
+    left, right = random_pair(2, 40, 60)
+    with torch.no_grad():
+        raw = model.train()(left, right).disparities[0]
+        prediction = model.eval()(left, right)
+    assert (raw < 0).any()
+    assert (prediction.disparity >= 0).all()
+    torch.testing.assert_close(prediction.disparity, raw.clamp_min(0))
 
 
 def test_without_confidence_heads():
@@ -78,7 +108,7 @@ def test_eval_output_is_finest_train_scale():
         train_out = model.train()(left, right)
         prediction = model.eval()(left, right)
     assert prediction.disparity.shape == prediction.confidence.shape == (2, 1, 45, 70)
-    torch.testing.assert_close(prediction.disparity, train_out.disparities[0])
+    torch.testing.assert_close(prediction.disparity, F.relu(train_out.disparities[0]))
     torch.testing.assert_close(prediction.confidence, torch.sigmoid(train_out.logits[0]))
     assert ((prediction.confidence > 0) & (prediction.confidence < 1)).all()
     # Zero confidence-head biases: the initial confidence is moderate.

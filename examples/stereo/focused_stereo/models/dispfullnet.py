@@ -22,9 +22,11 @@ SIZE_MULTIPLE = 2 ** (NUM_SCALES - 1)
 class MultiScaleOutput(NamedTuple):
     """Training-mode output, finest scale first (1/1, 1/2, ..., 1/64).
 
-    ``disparities[s]`` is ``[B, 1, ceil(H / 2**s), ceil(W / 2**s)]``, positive, in pixels of the
-    input resolution. ``logits[s]`` has the same shape (confidence before the sigmoid), or
-    ``logits`` is ``None`` for a model built with ``confidence=False``.
+    ``disparities[s]`` is ``[B, 1, ceil(H / 2**s), ceil(W / 2**s)]``, in pixels of the input
+    resolution: the raw, un-clamped regression (it can be negative), so that a prediction that
+    overshoots below zero still gets a gradient from the non-negative targets. ``logits[s]`` has
+    the same shape (confidence before the sigmoid), or ``logits`` is ``None`` for a model built
+    with ``confidence=False``.
     """
 
     disparities: tuple[Tensor, ...]
@@ -93,8 +95,12 @@ class DispFullNet(nn.Module):
     Conventions:
         - **Disparity sign**: positive. A left pixel at ``x`` matches the right pixel at
           ``x - d``. (The original release predicts negative flow-x and clamps with
-          ``min(x, 0)``; here every returned prediction goes through a ReLU instead.) The raw,
-          un-clamped prediction is what the learned up-sampling passes to the next level.
+          ``min(x, 0)``.) Training mode returns the raw, un-clamped predictions: a ReLU there
+          would zero the gradient of every pixel predicted below zero, and a model pushed
+          negative (e.g. by a loss spike) would then predict 0 forever. The targets are
+          non-negative, so the loss pulls such predictions back up. Eval mode clamps with a
+          ReLU, so ``Prediction.disparity`` is never negative. The raw prediction is also what
+          the learned up-sampling passes to the next level.
         - **Units**: every scale's prediction head regresses disparity directly in pixels of the
           input resolution (targets at a coarse scale are down-sampled, not divided by the
           scale), so ``disparities[s]`` needs no rescaling.
@@ -274,7 +280,7 @@ class DispFullNet(nn.Module):
         disparities = []
         for s, prediction in enumerate(reversed(predictions)):
             h, w = -(-height // 2**s), -(-width // 2**s)
-            disparities.append(F.relu(prediction[..., :h, :w]))
+            disparities.append(prediction[..., :h, :w])
         logits = None
         if self.confidence_heads is not None:
             logits = []
