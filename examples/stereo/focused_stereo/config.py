@@ -148,6 +148,9 @@ class OptimConfig:
         weight_decay: L2 penalty added by Adam.
         milestones: iterations at which the learning rate is multiplied by ``gamma``.
         gamma: learning-rate factor at each milestone.
+        clip_grad_norm: largest total L2 norm of the gradient (over all parameters) before the
+            Adam step; larger gradients are scaled down to it, so that one bad batch cannot throw
+            the model far off. ``None``: no clipping.
     """
 
     lr: float = 5e-5
@@ -155,6 +158,7 @@ class OptimConfig:
     weight_decay: float = 0.0
     milestones: list[int] = field(default_factory=lambda: [50_000, 100_000, 150_000])
     gamma: float = 0.5
+    clip_grad_norm: float | None = None
 
 
 @dataclass
@@ -488,6 +492,13 @@ def _validate(cfg: TrainConfig) -> None:
     _check(math.isfinite(optim.lr) and optim.lr > 0, "optim.lr", "finite and > 0", optim.lr)
     _check(all(0 <= b < 1 for b in optim.betas), "optim.betas", "in [0, 1)", optim.betas)
     _check(optim.weight_decay >= 0, "optim.weight_decay", ">= 0", optim.weight_decay)
+    _check(
+        optim.clip_grad_norm is None
+        or (math.isfinite(optim.clip_grad_norm) and optim.clip_grad_norm > 0),
+        "optim.clip_grad_norm",
+        "finite and > 0, or null",
+        optim.clip_grad_norm,
+    )
     _check(
         math.isfinite(optim.gamma) and optim.gamma > 0, "optim.gamma", "finite and > 0", optim.gamma
     )

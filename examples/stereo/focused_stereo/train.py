@@ -353,6 +353,12 @@ class _Trainer:
             )
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(loss).backward()
+        max_norm = self.cfg.optim.clip_grad_norm
+        if max_norm is not None:
+            # Clip the true gradients: undo the fp16 loss scale first (a no-op without scaling).
+            # Under DDP the gradients are already averaged, so every process clips alike.
+            self.scaler.unscale_(self.optimizer)
+            nn.utils.clip_grad_norm_(self.model.parameters(), max_norm)
         self.scaler.step(self.optimizer)
         self.scaler.update()
         self.scheduler.step()
