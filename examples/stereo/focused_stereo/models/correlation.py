@@ -29,8 +29,10 @@ __all__ = ["correlation_1d", "correlation_1d_reference"]
 
 # Elements of one row-product tile ([rows, tile, tile + 2D]); 2**24 float32 values = 64 MiB.
 _DEFAULT_TILE_ELEMENTS = 2**24
-# Narrower tiles waste fewer products outside the band; on 2 CPU cores 64-96 measured fastest.
-_DEFAULT_MAX_TILE = 96
+# Narrower tiles waste fewer products outside the band, wider ones run fewer, larger matrix
+# products. On 2 CPU cores, 1 thread, 192 measured fastest at W = 192 (188 ms against 218 ms for
+# 96, fwd+bwd, B=2 C=128 H=96 D=40) and at W = 304 (162 ms against 181 ms).
+_DEFAULT_MAX_TILE = 192
 
 
 def _check_inputs(left: Tensor, right: Tensor, max_displacement: int) -> None:
