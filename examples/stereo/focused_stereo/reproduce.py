@@ -73,7 +73,9 @@ class CpuBudget:
     baseline included, so that all get the same number of steps) is fine-tuned from it for
     ``iterations`` at ``finetune_lr``. In each phase the learning rate halves at 60 % and 85 % of
     its steps and the multi-scale weights move to the finest scale at 60 %. The two coarsest
-    scales (1x2 and 2x4 cells at 64x128) get no weight.
+    scales (1x2 and 2x4 cells at 64x128) get no weight. Gradients are clipped to a total norm of
+    ``clip_grad_norm`` (about the typical norm early in pretraining, so that only the spikes of
+    the lr-1e-3 phase are cut).
     """
 
     pretrain_iterations: int
@@ -87,6 +89,7 @@ class CpuBudget:
     test_images: int
     lr: float
     finetune_lr: float
+    clip_grad_norm: float | None
 
     def overrides(self, *, iterations: int | None = None, test_images: int | None = None,
                   device: str = "auto", pretrain: bool = False) -> list[str]:
@@ -98,6 +101,7 @@ class CpuBudget:
         schedule = [[0, [1.0, 0.5, 0.25, 0.125, 0.0625, 0.0, 0.0]],
                     [late, [1.0, 0.25, 0.0, 0.0, 0.0, 0.0, 0.0]]]
         height, width = self.size
+        clip = "null" if self.clip_grad_norm is None else self.clip_grad_norm
         return [
             "data.dataset=flying-shapes",
             f"data.size=[{height}, {width}]",
@@ -110,6 +114,7 @@ class CpuBudget:
             f"model.max_displacement={self.max_displacement}",
             f"optim.lr={self.lr if pretrain else self.finetune_lr}",
             f"optim.milestones=[{late}, {later}]",
+            f"optim.clip_grad_norm={clip}",
             f"loss.weight_schedule={schedule}",
             f"train.iterations={iterations}",
             f"train.batch_size={self.batch_size}",
@@ -120,17 +125,18 @@ class CpuBudget:
         ]
 
 
-# Wall times measured on 2 CPU cores with one PyTorch thread: default 9.3 min, quick 85 s (with
-# other processes sharing the cores, a default of 3000 steps instead of 3600 took 9.5 min). With
-# lr 1e-3 held past ~1200 steps the pretraining was seen to diverge to all-zero disparity, hence
-# the early learning-rate drops of these schedules.
+# Wall times measured on 2 CPU cores with one PyTorch thread: default 11.6 min (pretraining 356 s,
+# each fine-tuning 108-114 s), quick 80 s. Before training-mode predictions were un-clamped, lr
+# 1e-3 held past ~1200 steps was seen to diverge to all-zero disparity; with raw predictions and
+# the gradient clip, a 2300-step pretraining holding it for 1380 steps reached a test EPE of
+# 2.66 px clipped vs 2.77 px unclipped (one run each).
 CPU_BUDGETS: dict[str, CpuBudget] = {
-    "default": CpuBudget(pretrain_iterations=1500, iterations=700, batch_size=8, size=(64, 128),
+    "default": CpuBudget(pretrain_iterations=2300, iterations=700, batch_size=8, size=(64, 128),
                          width=0.25, max_displacement=12, max_disparity=40.0, train_scenes=16384,
-                         test_images=32, lr=1e-3, finetune_lr=5e-4),
+                         test_images=32, lr=1e-3, finetune_lr=5e-4, clip_grad_norm=25.0),
     "quick": CpuBudget(pretrain_iterations=250, iterations=80, batch_size=8, size=(64, 128),
                        width=0.25, max_displacement=12, max_disparity=40.0, train_scenes=4096,
-                       test_images=16, lr=1e-3, finetune_lr=5e-4),
+                       test_images=16, lr=1e-3, finetune_lr=5e-4, clip_grad_norm=25.0),
 }
 
 
