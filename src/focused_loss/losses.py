@@ -17,6 +17,8 @@ _REDUCTIONS = ("mean", "sum", "none")
 
 
 class _FocusedBase(nn.Module):
+    """Shared constructor and call of the focused losses; subclasses set ``_functional``."""
+
     def __init__(
         self,
         *,
@@ -34,6 +36,21 @@ class _FocusedBase(nn.Module):
         self.reduction = reduction
         self.full = full
         self.validate_args = validate_args
+
+    def forward(
+        self,
+        pred: Tensor,
+        target: Tensor,
+        confidence: Tensor | None = None,
+        *,
+        logits: Tensor | None = None,
+        mask: Tensor | None = None,
+    ) -> Tensor:
+        return self._functional(
+            pred, target, confidence, logits=logits, mask=mask, variance=self.variance,
+            prior=self.prior, reduction=self.reduction, full=self.full,
+            validate_args=self.validate_args,
+        )
 
     def extra_repr(self) -> str:
         return (
@@ -88,20 +105,7 @@ class FocusedL1(_FocusedBase):
         2.1251
     """
 
-    def forward(
-        self,
-        pred: Tensor,
-        target: Tensor,
-        confidence: Tensor | None = None,
-        *,
-        logits: Tensor | None = None,
-        mask: Tensor | None = None,
-    ) -> Tensor:
-        return F.focused_l1_loss(
-            pred, target, confidence, logits=logits, mask=mask, variance=self.variance,
-            prior=self.prior, reduction=self.reduction, full=self.full,
-            validate_args=self.validate_args,
-        )
+    _functional = staticmethod(F.focused_l1_loss)
 
 
 class FocusedL2(_FocusedBase):
@@ -124,20 +128,7 @@ class FocusedL2(_FocusedBase):
         tensor([0.5000, 4.5000])
     """
 
-    def forward(
-        self,
-        pred: Tensor,
-        target: Tensor,
-        confidence: Tensor | None = None,
-        *,
-        logits: Tensor | None = None,
-        mask: Tensor | None = None,
-    ) -> Tensor:
-        return F.focused_l2_loss(
-            pred, target, confidence, logits=logits, mask=mask, variance=self.variance,
-            prior=self.prior, reduction=self.reduction, full=self.full,
-            validate_args=self.validate_args,
-        )
+    _functional = staticmethod(F.focused_l2_loss)
 
 
 class MaskedL1(nn.Module):
