@@ -5,7 +5,7 @@ from __future__ import annotations
 from torch import Tensor, nn
 
 from . import functional as F
-from .functional import Reduction
+from .functional import _REDUCTIONS, Reduction
 from .priors import Prior
 from .priors import resolve as resolve_prior
 from .variance import VarianceMap
@@ -13,7 +13,11 @@ from .variance import resolve as resolve_variance
 
 __all__ = ["FocusedL1", "FocusedL2", "MaskedL1"]
 
-_REDUCTIONS = ("mean", "sum", "none")
+
+def _check_reduction(reduction: str) -> None:
+    # Checked at construction too, so a typo fails where the module is built, not at first call.
+    if reduction not in _REDUCTIONS:
+        raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
 
 
 class _FocusedBase(nn.Module):
@@ -29,8 +33,7 @@ class _FocusedBase(nn.Module):
         validate_args: bool = False,
     ) -> None:
         super().__init__()
-        if reduction not in _REDUCTIONS:
-            raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
+        _check_reduction(reduction)
         self.variance = resolve_variance(variance)
         self.prior = resolve_prior(prior)
         self.reduction = reduction
@@ -156,8 +159,7 @@ class MaskedL1(nn.Module):
 
     def __init__(self, *, reduction: Reduction = "mean", validate_args: bool = False) -> None:
         super().__init__()
-        if reduction not in _REDUCTIONS:
-            raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
+        _check_reduction(reduction)
         self.reduction = reduction
         self.validate_args = validate_args
 
