@@ -45,13 +45,16 @@ def saved_bytes(fn) -> int:
     return sum(seen.values())
 
 
-def time_fwd_bwd(fn, leaves) -> tuple[float, float]:
-    """Wall-clock and process CPU seconds of one forward + backward."""
+def time_fwd_bwd(fn, leaves) -> tuple[float, float, float]:
+    """Wall-clock and process CPU seconds of one forward + backward, and the forward's share
+    of the wall-clock time (seconds)."""
     for leaf in leaves:
         leaf.grad = None
     wall, cpu = time.perf_counter(), time.process_time()
-    fn().backward()
-    return time.perf_counter() - wall, time.process_time() - cpu
+    loss = fn()
+    forward = time.perf_counter() - wall
+    loss.backward()
+    return time.perf_counter() - wall, time.process_time() - cpu, forward
 
 
 def cpu_model() -> str:
@@ -102,7 +105,7 @@ def main() -> None:
             FocusedL1(variance=LinearVariance(k=4.0, a=5.0), prior=PowerPrior(gamma=1.0)))
         compiled_case = (lambda: compiled(pred, target, logits=logits, mask=mask), [pred, logits])
         # The first call traces and compiles; its time less a steady call is the compile time.
-        first, _ = time_fwd_bwd(*compiled_case)
+        first = time_fwd_bwd(*compiled_case)[0]
         steady = min(time_fwd_bwd(*compiled_case)[0] for _ in range(3))
         compile_seconds = first - steady
         cases["compiled FocusedL1 (logits, mask)"] = compiled_case
@@ -112,16 +115,18 @@ def main() -> None:
     # Interleave the cases round by round so that load from other processes hits all alike.
     # Other processes only ever add time, so the minimum over rounds is the least disturbed
     # measurement; process CPU time is less sensitive to preemption than wall time.
-    times: dict[str, list[tuple[float, float]]] = {name: [] for name in cases}
+    times: dict[str, list[tuple[float, float, float]]] = {name: [] for name in cases}
     for round_ in range(args.repeats + 1):
         for name, (fn, leaves) in cases.items():
             measured = time_fwd_bwd(fn, leaves)
             if round_ > 0:  # round 0 warms up
                 times[name].append(measured)
     load_after = os.getloadavg()
-    wall = {name: min(w for w, _ in ts) for name, ts in times.items()}
-    cpu = {name: min(c for _, c in ts) for name, ts in times.items()}
-    median = {name: sorted(w for w, _ in ts)[len(ts) // 2] for name, ts in times.items()}
+    wall = {name: min(w for w, _, _ in ts) for name, ts in times.items()}
+    cpu = {name: min(c for _, c, _ in ts) for name, ts in times.items()}
+    median = {name: sorted(w for w, _, _ in ts)[len(ts) // 2] for name, ts in times.items()}
+    # Forward and backward of the same (fastest) round, so that the two add up to "wall".
+    forward = {name: min(ts)[2] for name, ts in times.items()}
     base = next(iter(cases))
 
     print(f"machine: {cpu_model()}, {os.cpu_count()} logical CPUs, torch {torch.__version__}, "
@@ -130,12 +135,14 @@ def main() -> None:
     if compile_seconds is not None:
         print(f"torch.compile (inductor) first call minus a steady call: {compile_seconds:.1f} s")
     print(f"{'loss':34s} {'wall ms':>8s} {'x l1':>6s} {'cpu ms':>8s} {'x l1':>6s} "
-          f"{'median ms':>10s} {'x l1':>6s} {'saved MB':>9s} {'maps':>5s}")
+          f"{'median ms':>10s} {'x l1':>6s} {'fwd ms':>7s} {'bwd ms':>7s} "
+          f"{'saved MB':>9s} {'maps':>5s}")
     for name, (fn, _) in cases.items():
         saved = saved_bytes(fn)
         print(f"{name:34s} {wall[name] * 1e3:8.2f} {wall[name] / wall[base]:6.2f} "
               f"{cpu[name] * 1e3:8.2f} {cpu[name] / cpu[base]:6.2f} "
               f"{median[name] * 1e3:10.2f} {median[name] / median[base]:6.2f} "
+              f"{forward[name] * 1e3:7.2f} {(wall[name] - forward[name]) * 1e3:7.2f} "
               f"{saved / 2**20:9.1f} {saved / map_bytes:5.2f}")
 
 
