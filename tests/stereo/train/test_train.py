@@ -244,3 +244,41 @@ def test_dataloader_workers_do_not_change_the_run(straight_run, tiny_config, tmp
     cfg = tiny_config("data.length=6", "train.iterations=2", "train.workers=2")
     result = train(cfg, tmp_path, progress=False)
     assert_same_state(result.checkpoint, reference.run_dir / "checkpoints" / "step_0000002.pt")
+
+
+class _RecordingWriter:
+    """Stands in for ``torch.utils.tensorboard.SummaryWriter`` (TensorBoard is optional and not
+    a test dependency): records what training writes."""
+
+    instances: list["_RecordingWriter"] = []
+
+    def __init__(self, log_dir):
+        self.log_dir, self.scalars, self.closed = log_dir, [], False
+        self.instances.append(self)
+
+    def add_scalar(self, tag, value, step):
+        self.scalars.append((tag, value, step))
+
+    def close(self):
+        self.closed = True
+
+
+def test_tensorboard_gets_every_logged_scalar_when_installed(tiny_config, tmp_path, monkeypatch):
+    fake = type(sys)("torch.utils.tensorboard")
+    fake.SummaryWriter = _RecordingWriter
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", fake)
+    monkeypatch.setattr(_RecordingWriter, "instances", [])
+    result = train(tiny_config("train.iterations=2"), tmp_path, progress=False)
+
+    (writer,) = _RecordingWriter.instances
+    assert writer.log_dir == str(result.run_dir / "tensorboard") and writer.closed
+    records = [json.loads(line) for line in (result.run_dir / "log.jsonl").read_text().splitlines()]
+    expected = [
+        (f"{record['kind']}/{key}", value, record["step"])
+        for record in records
+        for key, value in record.items()
+        if key not in ("kind", "step") and isinstance(value, (int, float))
+    ]
+    assert writer.scalars == expected
+    tags = {tag for tag, _, _ in writer.scalars}
+    assert {"train/loss", "train/lr", "val/epe", "val/auc_avr"} <= tags
