@@ -1,0 +1,336 @@
+"""One short pass over the CUDA code paths, with timings, for a machine that has a GPU.
+
+Run: ``python benchmarks/device_check.py [--device cuda]`` (a few minutes on one GPU, most of it
+compilation). ``--device cpu`` runs the same checks on the CPU, with bfloat16 as the
+only autocast type and gloo in place of NCCL, to try the script itself where no GPU is lent.
+
+Checks, each printed as PASS or FAIL with what it measured:
+
+1. FocusedL1 and FocusedL2 on the device (closed form and generic path, float mask) against the
+   float64 CPU computation: loss and both gradients.
+2. The losses under ``torch.autocast`` (float16 and bfloat16 on CUDA): finite, close to float32,
+   gradients in the inputs' dtype; float16 training steps with ``GradScaler``.
+3. ``torch.compile(FocusedL1())`` on the device equals the eager loss and gradients.
+4. ``focused_stereo.train`` for a few steps on the device: AMP float16 (with gradient scaling),
+   AMP bfloat16 and channels-last.
+5. The same training under ``torchrun`` with one process (NCCL on CUDA).
+
+Timings, side by side in this process: forward + backward of FocusedL1 (logits, mask) against
+``F.l1_loss`` (no mask) at (8, 1, 384, 768), eager and compiled, with peak memory on CUDA; and one
+full-width DispFullNet training step (forward, multi-scale focused loss, backward, Adam) in
+float32 and under bfloat16 autocast.
+
+The exit status is the number of failed checks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+import traceback
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from focused_stereo.config import load_config, save_config
+from focused_stereo.models import DispFullNet
+from focused_stereo.train import train
+
+from focused_loss import (
+    BetaPrior,
+    ExponentialVariance,
+    FocusedL1,
+    FocusedL2,
+    LinearVariance,
+    MultiScaleLoss,
+    PowerPrior,
+)
+
+# The cpu-small preset shrunk to a few seconds of training (as in the training tests).
+TINY_TRAINING = (
+    "data.size=[64, 128]",
+    "data.length=16",
+    "data.val_length=2",
+    "model.width=0.125",
+    "train.batch_size=2",
+    "train.iterations=3",
+    "train.log_every=1",
+    "train.val_every=0",
+    "train.val_batch_size=2",
+    "train.ckpt_every=0",
+    "train.workers=0",
+)
+SCALE_WEIGHTS = (0.32, 0.16, 0.08, 0.04, 0.02, 0.01, 0.005)
+
+
+class Report:
+    """Collects PASS / FAIL lines; a check that raises is a FAIL with its traceback."""
+
+    def __init__(self) -> None:
+        self.failures = 0
+
+    def check(self, name: str, fn: Callable[[], str]) -> None:
+        try:
+            detail = fn()
+        except Exception:  # a failed check must not hide the ones after it
+            self.failures += 1
+            print(f"FAIL {name}\n{traceback.format_exc()}", flush=True)
+        else:
+            print(f"PASS {name}: {detail}", flush=True)
+
+
+def synchronize(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def best_time(fn: Callable[[], object], device: torch.device, repeats: int) -> float:
+    """Best wall time in seconds over ``repeats`` calls, after two warm-up calls."""
+    for _ in range(2):
+        fn()
+    synchronize(device)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        synchronize(device)
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def loss_inputs(device: torch.device, shape=(2, 1, 48, 64), dtype=torch.float32):
+    g = torch.Generator().manual_seed(0)
+    pred = torch.randn(shape, generator=g, dtype=torch.float64).mul_(3)
+    target = torch.randn(shape, generator=g, dtype=torch.float64).mul_(3)
+    logits = torch.randn(shape, generator=g, dtype=torch.float64).mul_(4)
+    mask = (torch.rand(shape, generator=g) > 0.3).to(torch.float64)
+    return [t.to(device=device, dtype=dtype) for t in (pred, target, logits, mask)]
+
+
+def loss_and_grads(loss_fn, pred, target, logits, mask):
+    pred = pred.detach().requires_grad_(True)
+    logits = logits.detach().requires_grad_(True)
+    loss = loss_fn(pred, target, logits=logits, mask=mask)
+    grad_pred, grad_logits = torch.autograd.grad(loss, [pred, logits])
+    return loss.detach(), grad_pred, grad_logits
+
+
+LOSSES = {
+    "FocusedL1 linear+power": lambda: FocusedL1(variance=LinearVariance(4.0, 5.0),
+                                                prior=PowerPrior(1.0)),
+    "FocusedL2 linear+power": lambda: FocusedL2(variance=LinearVariance(4.0, 5.0),
+                                                prior=PowerPrior(0.5)),
+    "FocusedL1 exponential+beta": lambda: FocusedL1(variance=ExponentialVariance(0.5, 8.0),
+                                                    prior=BetaPrior(2.0, 1.5)),
+}
+
+
+def check_against_float64(device: torch.device) -> str:
+    worst = 0.0
+    for name, make in LOSSES.items():
+        loss_fn = make()
+        reference = loss_and_grads(loss_fn, *loss_inputs(torch.device("cpu"), dtype=torch.float64))
+        measured = loss_and_grads(loss_fn, *loss_inputs(device))
+        for ref, got in zip(reference, measured, strict=True):
+            torch.testing.assert_close(got.double().cpu(), ref, rtol=1e-4, atol=1e-6, msg=name)
+            worst = max(worst, (got.double().cpu() - ref).abs().max().item())
+    return f"{len(LOSSES)} losses, max |device - float64| over loss and gradients {worst:.1e}"
+
+
+def autocast_dtypes(device: torch.device) -> list[torch.dtype]:
+    return [torch.float16, torch.bfloat16] if device.type == "cuda" else [torch.bfloat16]
+
+
+def check_autocast(device: torch.device) -> str:
+    lines = []
+    for dtype in autocast_dtypes(device):
+        pred32, target, logits32, mask = loss_inputs(device)
+        exact = loss_and_grads(FocusedL1(), pred32, target, logits32, mask)[0]
+        # The network's outputs arrive in the autocast dtype; the loss computes in float32.
+        pred = pred32.to(dtype).requires_grad_(True)
+        logits = logits32.to(dtype).requires_grad_(True)
+        with torch.autocast(device.type, dtype=dtype):
+            loss = FocusedL1()(pred, target, logits=logits, mask=mask)
+        grad_pred, grad_logits = torch.autograd.grad(loss, [pred, logits])
+        assert loss.dtype == torch.float32 and torch.isfinite(loss), (loss.dtype, loss)
+        assert grad_pred.dtype == dtype and grad_logits.dtype == dtype
+        assert torch.isfinite(grad_pred).all() and torch.isfinite(grad_logits).all()
+        relative = abs(loss.item() - exact.item()) / abs(exact.item())
+        assert relative < 1e-2, relative
+        lines.append(f"{str(dtype).removeprefix('torch.')} loss within {relative:.1e} of float32")
+    if device.type == "cuda":
+        lines.append(grad_scaler_steps(device))
+    return "; ".join(lines)
+
+
+def grad_scaler_steps(device: torch.device) -> str:
+    """A small convolutional regressor trained 20 steps under float16 autocast and GradScaler."""
+    g = torch.Generator(device=device).manual_seed(0)
+    net = torch.nn.Conv2d(3, 2, 3, padding=1).to(device)
+    optimiser = torch.optim.Adam(net.parameters(), lr=1e-2)
+    scaler = torch.amp.GradScaler(device.type)
+    image = torch.randn(4, 3, 32, 32, generator=g, device=device)
+    target = image.mean(dim=1, keepdim=True)
+    loss_fn = FocusedL1()
+    losses = []
+    for _ in range(20):
+        with torch.autocast(device.type, dtype=torch.float16):
+            out = net(image)
+        loss = loss_fn(out[:, :1], target, logits=out[:, 1:])
+        optimiser.zero_grad(set_to_none=True)
+        scaler.scale(loss).backward()
+        scaler.step(optimiser)
+        scaler.update()
+        losses.append(loss.item())
+    assert all(map(math.isfinite, losses)) and losses[-1] < losses[0], losses
+    return f"GradScaler float16: loss {losses[0]:.3f} -> {losses[-1]:.3f} in 20 steps"
+
+
+def check_compile(device: torch.device) -> str:
+    inputs = loss_inputs(device)
+    eager = loss_and_grads(FocusedL1(), *inputs)
+    compiled = loss_and_grads(torch.compile(FocusedL1()), *inputs)
+    for a, b in zip(eager, compiled, strict=True):
+        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6)
+    return "compiled loss and gradients equal the eager ones"
+
+
+def tiny_training(device: torch.device, *overrides: str):
+    cfg = load_config("cpu-small", overrides=[*TINY_TRAINING, f"train.device={device}",
+                                              *overrides])
+    with tempfile.TemporaryDirectory() as run_dir:
+        result = train(cfg, run_dir, progress=False)
+        assert result.step == 3 and result.checkpoint.is_file()
+        return result.metrics
+
+
+def check_training(device: torch.device) -> str:
+    variants = {"float32": ()}
+    if device.type == "cuda":
+        variants["amp float16"] = ("train.amp=true", "train.amp_dtype=float16")
+        variants["amp bfloat16"] = ("train.amp=true", "train.amp_dtype=bfloat16")
+    variants["channels-last"] = ("train.channels_last=true",)
+    epe = {name: tiny_training(device, *overrides)["epe"] for name, overrides in variants.items()}
+    assert all(map(math.isfinite, epe.values())), epe
+    return ", ".join(f"{name} val EPE {value:.2f}" for name, value in epe.items())
+
+
+def check_torchrun(device: torch.device) -> str:
+    cfg = load_config("cpu-small", overrides=[*TINY_TRAINING, f"train.device={device}"])
+    with tempfile.TemporaryDirectory() as folder:
+        config_path = Path(folder) / "config.yaml"
+        save_config(cfg, config_path)
+        command = [
+            sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=1",
+            "-m", "focused_stereo", "train", "--config", str(config_path),
+            "--run-dir", str(Path(folder) / "run"), "--no-progress",
+        ]
+        done = subprocess.run(command, capture_output=True, text=True, timeout=600)
+        assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-4000:]
+        assert (Path(folder) / "run" / "checkpoints" / "last.pt").is_file()
+    backend = "NCCL" if device.type == "cuda" else "gloo"
+    return f"torchrun, 1 process ({backend}): 3 steps and a checkpoint"
+
+
+def loss_timings(device: torch.device, repeats: int) -> None:
+    shape = (8, 1, 384, 768)
+    g = torch.Generator().manual_seed(0)
+    pred = torch.randn(shape, generator=g).mul_(10).to(device).requires_grad_(True)
+    logits = torch.randn(shape, generator=g).to(device).requires_grad_(True)
+    target = torch.randn(shape, generator=g).mul_(10).to(device)
+    mask = (torch.rand(shape, generator=g) > 0.2).to(device)
+    focused, compiled = FocusedL1(), torch.compile(FocusedL1())
+    compiled_l1 = torch.compile(F.l1_loss)
+    cases = {
+        "F.l1_loss (no mask)": lambda: F.l1_loss(pred, target),
+        "compiled F.l1_loss (no mask)": lambda: compiled_l1(pred, target),
+        "FocusedL1 (logits, mask)": lambda: focused(pred, target, logits=logits, mask=mask),
+        "compiled FocusedL1 (logits, mask)": lambda: compiled(
+            pred, target, logits=logits, mask=mask),
+    }
+    print(f"\n## loss forward + backward, {shape} float32 on {device}, best of {repeats}")
+    print("| loss | ms | x F.l1_loss | peak extra MiB |")
+    print("|---|---:|---:|---:|")
+    base = None
+    for name, fn in cases.items():
+        def step(fn=fn):
+            pred.grad = logits.grad = None
+            fn().backward()
+
+        seconds = best_time(step, device, repeats)
+        peak = "-"
+        if device.type == "cuda":
+            pred.grad = logits.grad = None
+            torch.cuda.reset_peak_memory_stats(device)
+            before = torch.cuda.memory_allocated(device)
+            step()
+            peak = f"{(torch.cuda.max_memory_allocated(device) - before) / 2**20:.0f}"
+        base = base or seconds
+        print(f"| {name} | {seconds * 1e3:.3f} | {seconds / base:.2f} | {peak} |")
+
+
+def model_timings(device: torch.device, repeats: int, batch: int, size: tuple[int, int]) -> None:
+    g = torch.Generator().manual_seed(0)
+    left = torch.rand(batch, 3, *size, generator=g).to(device)
+    right = torch.rand(batch, 3, *size, generator=g).to(device)
+    disparity = torch.rand(batch, 1, *size, generator=g).mul_(100).to(device)
+    valid = torch.ones_like(disparity, dtype=torch.bool)
+    model = DispFullNet(width=1.0, generator=torch.Generator().manual_seed(0)).to(device).train()
+    loss_fn = MultiScaleLoss(FocusedL1(), weights=SCALE_WEIGHTS)
+    optimiser = torch.optim.Adam(model.parameters(), lr=1e-5)
+    print(f"\n## DispFullNet (width 1) training step, batch {batch}, {size[0]}x{size[1]}, "
+          f"on {device}, best of {repeats}")
+    print("| precision | step ms | pairs/s |")
+    print("|---|---:|---:|")
+    for name, dtype in (("float32", None), ("autocast bfloat16", torch.bfloat16)):
+        def step(dtype=dtype):
+            with torch.autocast(device.type, dtype=dtype or torch.float32,
+                                enabled=dtype is not None):
+                out = model(left, right)
+            loss = loss_fn([d.float() for d in out.disparities], disparity,
+                           logits=[c.float() for c in out.logits], mask=valid)
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            optimiser.step()
+
+        seconds = best_time(step, device, repeats)
+        print(f"| {name} | {seconds * 1e3:.1f} | {batch / seconds:.1f} |")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--device", default="cuda")
+    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--model-batch", type=int, default=4)
+    parser.add_argument("--model-size", type=int, nargs=2, default=(384, 768))
+    args = parser.parse_args()
+    device = torch.device(args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        print("no CUDA device here; pass --device cpu for a dry run")
+        return 1
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
+    print(f"device: {name}, torch {torch.__version__}, CUDA {torch.version.cuda}, "
+          f"{os.cpu_count()} logical CPUs")
+
+    report = Report()
+    report.check("losses against float64", lambda: check_against_float64(device))
+    report.check("autocast", lambda: check_autocast(device))
+    report.check("torch.compile", lambda: check_compile(device))
+    report.check("training", lambda: check_training(device))
+    report.check("torchrun", lambda: check_torchrun(device))
+    report.check("loss timings", lambda: loss_timings(device, args.repeats) or "printed above")
+    report.check("model timings", lambda: model_timings(
+        device, max(3, args.repeats // 4), args.model_batch, tuple(args.model_size))
+        or "printed above")
+    print(f"\n{report.failures} check(s) failed")
+    return report.failures
+
+
+if __name__ == "__main__":
+    sys.exit(main())
