@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import platform
-import subprocess
 import tempfile
 import time
 from collections.abc import Callable
@@ -23,20 +22,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from _machine import cpu_model
 from focused_stereo import transforms as T
 from focused_stereo.datasets import FlyingThings3D
 from focused_stereo.flying_shapes import FlyingShapes, available_difficulties
 from focused_stereo.io import write_pfm
 from PIL import Image
-
-
-def cpu_model() -> str:
-    try:
-        lines = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-    except (OSError, subprocess.CalledProcessError):
-        return platform.processor() or "unknown CPU"
-    names = [line.split(":", 1)[1].strip() for line in lines.splitlines() if "Model name" in line]
-    return names[0] if names else "unknown CPU"
 
 
 def rate(work: Callable[[int], None], count: int, repeats: int) -> tuple[float, float]:

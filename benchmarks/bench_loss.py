@@ -10,12 +10,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
-import subprocess
 import time
 
 import torch
 import torch.nn.functional as F
+from _machine import cpu_model
 from torch import nn
 
 from focused_loss import FocusedL1, LinearVariance, PowerPrior
@@ -55,17 +54,6 @@ def time_fwd_bwd(fn, leaves) -> tuple[float, float, float]:
     forward = time.perf_counter() - wall
     loss.backward()
     return time.perf_counter() - wall, time.process_time() - cpu, forward
-
-
-def cpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-    except (OSError, subprocess.CalledProcessError):
-        return platform.processor() or "unknown"
-    for line in out.splitlines():
-        if line.startswith("Model name"):
-            return line.split(":", 1)[1].strip()
-    return "unknown"
 
 
 def main() -> None:

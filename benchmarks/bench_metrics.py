@@ -21,6 +21,7 @@ import time
 
 import numpy as np
 import torch
+from _machine import cpu_model
 
 from focused_loss.metrics import ConfidenceEvaluator, auc, default_densities, roc_curve
 
@@ -29,15 +30,9 @@ THRESHOLD = 1.0
 
 
 def machine() -> str:
-    model = platform.processor() or "unknown CPU"
-    try:
-        with open("/proc/cpuinfo") as info:
-            model = next(line.split(":", 1)[1].strip() for line in info
-                         if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return (f"{model}; torch {torch.__version__} ({torch.get_num_threads()} intra-op threads); "
-            f"numpy {np.__version__}; python {platform.python_version()}")
+    return (f"{cpu_model()}; torch {torch.__version__} "
+            f"({torch.get_num_threads()} intra-op threads); numpy {np.__version__}; "
+            f"python {platform.python_version()}")
 
 
 def make_image(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -16,12 +16,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
-import subprocess
 import time
 from collections.abc import Callable
 
 import torch
+from _machine import cpu_model
 from focused_stereo.flying_shapes import FlyingShapes
 from focused_stereo.models import DispFullNet
 from focused_stereo.models.correlation import correlation_1d, correlation_1d_reference
@@ -29,17 +28,6 @@ from focused_stereo.models.correlation import correlation_1d, correlation_1d_ref
 from focused_loss import FocusedL1, MultiScaleLoss
 
 SCALE_WEIGHTS = (0.32, 0.16, 0.08, 0.04, 0.02, 0.01, 0.005)
-
-
-def cpu_model() -> str:
-    try:
-        lscpu = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-    except (OSError, subprocess.CalledProcessError):
-        return platform.processor() or "unknown"
-    for line in lscpu.splitlines():
-        if line.startswith("Model name:"):
-            return line.split(":", 1)[1].strip()
-    return "unknown"
 
 
 def timed(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
