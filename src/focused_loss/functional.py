@@ -42,16 +42,25 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
+from ._checks import real_parameter
 from .priors import PowerPrior, Prior, UniformPrior
 from .priors import resolve as resolve_prior
 from .variance import LinearVariance, VarianceMap
 from .variance import resolve as resolve_variance
 
-__all__ = ["focused_l1_loss", "focused_l2_loss", "masked_l1_loss", "reduce_loss"]
+__all__ = [
+    "DEFAULT_LOGIT_PENALTY",
+    "focused_l2_loss",
+    "masked_l1_loss",
+    "reduce_loss",
+]
 
 Reduction = Literal["mean", "sum", "none"]
 _REDUCTIONS = ("mean", "sum", "none")
 _LOG_2 = math.log(2.0)
+#: Default weight of the ridge on the confidence logit: it bounds the optimal logit at about 4.8
+#: (c = 0.992) and moves the paper's optima in (0.3, 0.9) by less than 0.03 in c.
+DEFAULT_LOGIT_PENALTY = 0.01
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
@@ -124,6 +133,7 @@ def focused_l1_loss(
     prior: str | Prior | None = None,
     reduction: Reduction = "mean",
     full: bool = False,
+    logit_penalty: float = DEFAULT_LOGIT_PENALTY,
     validate_args: bool = False,
 ) -> Tensor:
     r"""Focused L1 (Laplacian) loss, eq. (12) of Xiao, Sun & Yang.
@@ -131,9 +141,18 @@ def focused_l1_loss(
     .. math::
 
         \ell_i = \frac{|y_i - f_i|}{b(c_i)} + \log b(c_i) - \log \tilde p(c_i)
+                 + \frac{\lambda}{2} \operatorname{logit}(c_i)^2
                  \;\big[+ \log 2 + \log Z\big]_{\text{full}}
 
-    reduced over the valid elements by :func:`reduce_loss`.
+    reduced over the valid elements by :func:`reduce_loss`. The last term, a weak ridge on the
+    confidence logit, is not in the paper: with the paper's :math:`b` and prior the optimal
+    confidence is exactly 1 for every small error (:math:`e \le 1 + \gamma / k`), so the logit
+    that minimises the paper's loss is :math:`+\infty`. Trained logits then run off to values
+    where the sigmoid saturates, its gradient :math:`c (1 - c)` vanishes, and a pixel that turns
+    out to be wrong can no longer be pulled back; on shared weights the confidence can come out
+    inverted. The ridge makes the optimum finite for every error, strictly decreasing in it, and
+    leaves it unchanged where the paper's optimum is interior (see :doc:`/concepts`).
+    ``logit_penalty=0`` is the paper's loss exactly.
 
     Args:
         pred: prediction :math:`f`.
@@ -152,7 +171,10 @@ def focused_l1_loss(
         reduction: ``"mean"`` (over valid elements), ``"sum"`` or ``"none"`` (0 at invalid
             elements).
         full: add :math:`\log 2` and the prior's :math:`\log Z`, making the value an exact
-            negative log-likelihood.
+            negative log-likelihood (plus the logit penalty, when it is not 0).
+        logit_penalty: weight :math:`\lambda \ge 0` of the ridge on the logit; default
+            ``0.01``. ``0`` gives the paper's loss. With ``confidence`` instead of ``logits`` the
+            logit is computed from the clamped confidence.
         validate_args: also check values (confidence in :math:`[0, 1]`, finite logits,
             non-negative weights), which synchronises with the device.
 
@@ -170,12 +192,12 @@ def focused_l1_loss(
         >>> import focused_loss.functional as FF
         >>> pred = torch.tensor([1.0, 2.0]); target = torch.tensor([1.0, 12.0])
         >>> FF.focused_l1_loss(pred, target, torch.tensor([1.0, 0.0]), prior="uniform",
-        ...                    reduction="none")
+        ...                    reduction="none", logit_penalty=0.0)
         tensor([0.0000, 3.6094])
     """
     return _focused(
         _L1, pred, target, confidence, logits, mask,
-        variance, prior, reduction, full, validate_args, "focused_l1_loss",
+        variance, prior, reduction, full, logit_penalty, validate_args, "focused_l1_loss",
     )
 
 
@@ -190,6 +212,7 @@ def focused_l2_loss(
     prior: str | Prior | None = None,
     reduction: Reduction = "mean",
     full: bool = False,
+    logit_penalty: float = DEFAULT_LOGIT_PENALTY,
     validate_args: bool = False,
 ) -> Tensor:
     r"""Focused L2 (Gaussian) loss; :math:`b(c)` is the standard deviation.
@@ -197,6 +220,7 @@ def focused_l2_loss(
     .. math::
 
         \ell_i = \frac{(y_i - f_i)^2}{2\, b(c_i)^2} + \log b(c_i) - \log \tilde p(c_i)
+                 + \frac{\lambda}{2} \operatorname{logit}(c_i)^2
                  \;\big[+ \tfrac12 \log 2\pi + \log Z\big]_{\text{full}}
 
     reduced over the valid elements by :func:`reduce_loss`. With :math:`b \equiv 1` and a uniform
@@ -207,7 +231,9 @@ def focused_l2_loss(
             as in :func:`focused_l1_loss`.
         full: add :math:`\tfrac12 \log 2\pi` and the prior's :math:`\log Z`; the value then equals
             ``nn.GaussianNLLLoss(full=True)`` with ``var = b(c)**2`` plus the prior's
-            :math:`-\log p(c)`.
+            :math:`-\log p(c)` (plus the logit penalty, when it is not 0).
+        logit_penalty: weight of the ridge :math:`\tfrac{\lambda}{2} \operatorname{logit}(c)^2`,
+            as in :func:`focused_l1_loss`.
 
     Shape:
         As in :func:`focused_l1_loss`.
@@ -216,12 +242,12 @@ def focused_l2_loss(
         >>> import torch
         >>> import focused_loss.functional as FF
         >>> FF.focused_l2_loss(torch.tensor([0.0]), torch.tensor([2.0]), torch.tensor([1.0]),
-        ...                    prior="uniform")
+        ...                    prior="uniform", logit_penalty=0.0)
         tensor(2.)
     """
     return _focused(
         _L2, pred, target, confidence, logits, mask,
-        variance, prior, reduction, full, validate_args, "focused_l2_loss",
+        variance, prior, reduction, full, logit_penalty, validate_args, "focused_l2_loss",
     )
 
 
@@ -258,7 +284,7 @@ def masked_l1_loss(
         raise ValueError("masked_l1_loss takes no confidence or logits; pass None")
     return _focused(
         _PLAIN_L1, pred, target, None, None, mask,
-        None, None, reduction, False, validate_args, "masked_l1_loss",
+        None, None, reduction, False, 0.0, validate_args, "masked_l1_loss",
     )
 
 
@@ -277,12 +303,14 @@ def _focused(
     prior: str | Prior | None,
     reduction: str,
     full: bool,
+    logit_penalty: float,
     validate_args: bool,
     name: str,
 ) -> Tensor:
     if reduction not in _REDUCTIONS:
         raise ValueError(f"{name}: reduction must be one of {_REDUCTIONS}, got {reduction!r}")
     source = _check_inputs(name, kind, pred, target, confidence, logits, mask)
+    logit_penalty = real_parameter(name, "logit_penalty", logit_penalty, at_least=0.0)
     if validate_args:
         _validate_values(name, confidence, logits, mask)
     variance_map = LinearVariance() if variance is None else resolve_variance(variance)
@@ -300,6 +328,7 @@ def _focused(
         prior=prior_obj,
         from_logits=logits is not None,
         constant=_constant_term(kind, prior_obj) if full else 0.0,
+        logit_penalty=logit_penalty,
         reduction=reduction,
         grad_enabled=torch.is_grad_enabled(),
         closed_form=_closed_form(variance_map, prior_obj) if logits is not None else None,
@@ -318,6 +347,7 @@ class _KernelSpec(NamedTuple):
     prior: Prior
     from_logits: bool
     constant: float  # added to every valid element (``full=True``), else 0
+    logit_penalty: float  # lambda of the ridge lambda/2 * logit**2
     reduction: str
     # Function.forward always runs without grad mode, and needs_input_grad ignores
     # torch.no_grad(), so the caller's grad mode is recorded to skip gradients in evaluation.
@@ -515,10 +545,16 @@ def _closed_form_chunk(spec, pred, target, logits, mask, grad_pred_out, grad_log
         log_max = torch.maximum(c, complement, out=scratch[7]).log_()
         loss.sub_(log_max, alpha=gamma)
         loss.sub_(torch.clamp(logits, max=0.0, out=scratch[7]), alpha=gamma)
+    penalty = spec.logit_penalty
+    if penalty != 0.0:
+        loss.addcmul_(logits, logits, value=0.5 * penalty)
     if grad_logits_out is not None:
         grad = big_h.sub_(1.0).mul_(c)
         grad = torch.addcmul(grad.new_full((), -gamma), grad, inv_b, value=k, out=grad)
-        torch.mul(grad, complement, out=grad_logits_out).mul_(weight)
+        grad = torch.mul(grad, complement, out=grad_logits_out)
+        if penalty != 0.0:
+            grad.add_(logits, alpha=penalty)
+        grad.mul_(weight)
     return loss, weight
 
 
@@ -549,6 +585,10 @@ def _generic_chunk(spec, pred, target, source, mask, grad_pred_out, grad_source_
 
     loss = data_term + log_b
     _add_(loss, prior_value)
+    penalty = spec.logit_penalty
+    if penalty != 0.0:
+        logit = logits if logits is not None else torch.logit(prior_c)
+        loss.addcmul_(logit, logit, value=0.5 * penalty)
 
     if grad_pred_out is not None:
         # d/df = rho'(f - y) * scale, rho' = sign (L1) or 2 (f - y) (L2)
@@ -561,6 +601,10 @@ def _generic_chunk(spec, pred, target, source, mask, grad_pred_out, grad_source_
         if logits is not None:
             grad_c.mul_(confidence).mul_(complement)  # dc/dl = c (1 - c)
         _add_(grad_c, prior_grad)
+        if penalty != 0.0 and logits is not None:
+            grad_c.add_(logit, alpha=penalty)
+        elif penalty != 0.0:  # d logit / dc = 1 / (c (1 - c))
+            grad_c.addcdiv_(logit, prior_c * (1.0 - prior_c), value=penalty)
         torch.mul(grad_c, weight, out=grad_source_out)
     return loss, weight
 

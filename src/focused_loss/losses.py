@@ -5,6 +5,7 @@ from __future__ import annotations
 from torch import Tensor, nn
 
 from . import functional as F
+from ._checks import real_parameter
 from .functional import _REDUCTIONS, Reduction
 from .priors import Prior
 from .priors import resolve as resolve_prior
@@ -30,6 +31,7 @@ class _FocusedBase(nn.Module):
         prior: str | Prior = "power",
         reduction: Reduction = "mean",
         full: bool = False,
+        logit_penalty: float = F.DEFAULT_LOGIT_PENALTY,
         validate_args: bool = False,
     ) -> None:
         super().__init__()
@@ -38,6 +40,9 @@ class _FocusedBase(nn.Module):
         self.prior = resolve_prior(prior)
         self.reduction = reduction
         self.full = full
+        self.logit_penalty = real_parameter(
+            type(self).__name__, "logit_penalty", logit_penalty, at_least=0.0
+        )
         self.validate_args = validate_args
 
     def forward(
@@ -52,13 +57,13 @@ class _FocusedBase(nn.Module):
         return self._functional(
             pred, target, confidence, logits=logits, mask=mask, variance=self.variance,
             prior=self.prior, reduction=self.reduction, full=self.full,
-            validate_args=self.validate_args,
+            logit_penalty=self.logit_penalty, validate_args=self.validate_args,
         )
 
     def extra_repr(self) -> str:
         return (
             f"variance={self.variance!r}, prior={self.prior!r}, reduction={self.reduction!r}, "
-            f"full={self.full}"
+            f"full={self.full}, logit_penalty={self.logit_penalty}"
         )
 
 
@@ -68,10 +73,14 @@ class FocusedL1(_FocusedBase):
     .. math::
 
         \ell_i = \frac{|y_i - f_i|}{b(c_i)} + \log b(c_i) - \log \tilde p(c_i)
+                 + \frac{\lambda}{2} \operatorname{logit}(c_i)^2
                  \;\big[+ \log 2 + \log Z\big]_{\text{full}}
 
-    With the defaults, :math:`b(c) = 5 - 4c` and :math:`p(c) \propto c`, this is eq. (12) of Xiao,
-    Sun & Yang, "Confidence Inference for Focused Learning in Stereo Matching". Pixels the network
+    With :math:`b(c) = 5 - 4c`, :math:`p(c) \propto c` (the defaults) and ``logit_penalty=0`` this
+    is eq. (12) of Xiao, Sun & Yang, "Confidence Inference for Focused Learning in Stereo
+    Matching". The default ``logit_penalty=0.01`` adds a weak ridge on the confidence logit that
+    keeps the optimal logit finite, so that trained confidences neither saturate nor rank errors
+    backwards (:func:`focused_loss.functional.focused_l1_loss` says why). Pixels the network
     marks unconfident have their error attenuated by up to :math:`b_{\max}/b_{\min}`; the
     :math:`\log b - \log p` term charges for doing so. See
     :func:`focused_loss.functional.focused_l1_loss` for the numerics (invalid targets, clamping
@@ -82,7 +91,9 @@ class FocusedL1(_FocusedBase):
         prior: confidence prior or its name; default ``PowerPrior(gamma=1.0)``.
         reduction: ``"mean"`` over valid elements, ``"sum"``, or ``"none"`` (0 at invalid ones).
         full: add :math:`\log 2` and the prior's :math:`\log Z` (an exact negative
-            log-likelihood).
+            log-likelihood, plus the logit penalty when it is not 0).
+        logit_penalty: weight :math:`\lambda \ge 0` of the ridge on the logit; ``0`` gives the
+            paper's loss exactly.
         validate_args: check argument values in every call (synchronises with the device).
 
     Call:
@@ -104,7 +115,7 @@ class FocusedL1(_FocusedBase):
         >>> valid = target > 0
         >>> loss = loss_fn(pred, target, logits=logits, mask=valid)
         >>> loss.backward()
-        >>> round(loss.item(), 4)  # 1/3 + log 3 + log 2 at c = 0.5
+        >>> round(loss.item(), 4)  # 1/3 + log 3 + log 2 at c = 0.5 (logit 0: no penalty)
         2.1251
     """
 
@@ -117,11 +128,13 @@ class FocusedL2(_FocusedBase):
     .. math::
 
         \ell_i = \frac{(y_i - f_i)^2}{2\, b(c_i)^2} + \log b(c_i) - \log \tilde p(c_i)
+                 + \frac{\lambda}{2} \operatorname{logit}(c_i)^2
                  \;\big[+ \tfrac12 \log 2\pi + \log Z\big]_{\text{full}}
 
     Args, Call and Shape are those of :class:`FocusedL1` (same defaults:
-    ``LinearVariance(k=4.0, a=5.0)`` and ``PowerPrior(gamma=1.0)``); with ``full=True`` the value
-    is ``nn.GaussianNLLLoss(full=True)`` at ``var = b(c)**2`` plus the prior's :math:`-\log p(c)`.
+    ``LinearVariance(k=4.0, a=5.0)``, ``PowerPrior(gamma=1.0)``, ``logit_penalty=0.01``); with
+    ``full=True`` and ``logit_penalty=0`` the value is ``nn.GaussianNLLLoss(full=True)`` at
+    ``var = b(c)**2`` plus the prior's :math:`-\log p(c)`.
 
     Example:
         >>> import torch

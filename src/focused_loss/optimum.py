@@ -4,7 +4,8 @@ For an absolute error :math:`e \ge 0` the per-element focused L1 loss as a funct
 
 .. math::
 
-    \ell(c) = \frac{e}{b(c)} + \log b(c) - \log \tilde p(c), \qquad c \in [0, 1].
+    \ell(c) = \frac{e}{b(c)} + \log b(c) - \log \tilde p(c)
+              + \frac{\lambda}{2} \operatorname{logit}(c)^2, \qquad c \in [0, 1].
 
 A network trained to convergence sets each pixel's confidence to :math:`c^* = \arg\min \ell`, which
 makes :math:`c^*(e)` the reference for reading learned confidence maps.
@@ -17,6 +18,8 @@ import math
 import torch
 from torch import Tensor
 
+from ._checks import real_parameter
+from .functional import DEFAULT_LOGIT_PENALTY
 from .priors import PowerPrior, Prior
 from .priors import resolve as resolve_prior
 from .variance import LinearVariance, VarianceMap
@@ -34,10 +37,12 @@ def optimal_confidence(
     *,
     variance: str | VarianceMap = "linear",
     prior: str | Prior = "power",
+    logit_penalty: float = DEFAULT_LOGIT_PENALTY,
 ) -> Tensor:
-    r"""Elementwise :math:`c^*(e) = \arg\min_{c \in [0,1]} e/b(c) + \log b(c) - \log \tilde p(c)`.
+    r"""Elementwise :math:`c^*(e) = \arg\min_{c \in [0,1]} \ell(c)`, the loss above.
 
-    For ``LinearVariance`` with ``PowerPrior`` (including ``UniformPrior``), setting
+    With ``logit_penalty=0`` (the paper's loss), for ``LinearVariance`` with ``PowerPrior``
+    (including ``UniformPrior``), setting
     :math:`d\ell/dc = 0` and multiplying by :math:`c\, b(c)^2` gives the quadratic
 
     .. math::
@@ -45,7 +50,10 @@ def optimal_confidence(
         k^2 (1 - \gamma)\, c^2 + k\,(e - a + 2 \gamma a)\, c - \gamma a^2 = 0,
 
     and :math:`c^*` is whichever of its roots in :math:`[0, 1]` and the endpoints :math:`0, 1` has
-    the lowest loss. For any other map or prior a vectorised numeric search is used: the loss is
+    the lowest loss; :math:`c^* = 1` (an infinite logit) for every
+    :math:`e \le b_{\min} + \gamma / k`. With the default ridge (:math:`\lambda = 0.01`) the
+    optimum is strictly inside :math:`(0, 1)` for every error. For it, and for any other map or
+    prior, a vectorised numeric search is used: the loss is
     evaluated on a grid of 129 points spanning :math:`[0, 1]` (endpoints included), then the best
     grid interval is refined by 40 golden-section steps and the refined point is kept only if it
     beats the best grid point. The result is a global minimiser on :math:`[0, 1]` up to the
@@ -58,6 +66,8 @@ def optimal_confidence(
         error: absolute errors :math:`e \ge 0` (negative values are treated as :math:`|e|`).
         variance: variance map or its name (default ``LinearVariance(k=4.0, a=5.0)``).
         prior: confidence prior or its name (default ``PowerPrior(gamma=1.0)``).
+        logit_penalty: weight :math:`\lambda \ge 0` of the losses' ridge on the logit; the
+            default is theirs, ``0`` the paper's loss.
 
     Returns:
         Tensor of the shape of ``error`` (at least float32), without gradient.
@@ -66,29 +76,41 @@ def optimal_confidence(
         >>> import torch
         >>> from focused_loss import LinearVariance, PowerPrior, optimal_confidence
         >>> e = torch.tensor([10.0, 0.1])
-        >>> optimal_confidence(e, variance=LinearVariance(k=4.0, a=5.0), prior=PowerPrior(0.0))
+        >>> paper = dict(variance=LinearVariance(k=4.0, a=5.0), logit_penalty=0.0)
+        >>> optimal_confidence(e, prior=PowerPrior(0.0), **paper)
         tensor([0., 1.])
-        >>> optimal_confidence(e[:1], variance=LinearVariance(k=4.0, a=5.0), prior=PowerPrior(1.0))
+        >>> optimal_confidence(e[:1], prior=PowerPrior(1.0), **paper)
         tensor([0.4167])
+        >>> optimal_confidence(e, prior=PowerPrior(0.0))  # the default ridge: finite logits
+        tensor([0.0385, 0.9784])
     """
     variance_map = resolve_variance(variance)
     prior_obj = resolve_prior(prior)
+    penalty = real_parameter("optimal_confidence", "logit_penalty", logit_penalty, at_least=0.0)
     dtype = torch.promote_types(error.dtype, torch.float32)
     e = error.detach().to(dtype).abs()
     with torch.no_grad():
-        if type(variance_map) is LinearVariance and isinstance(prior_obj, PowerPrior):
+        if penalty == 0.0 and type(variance_map) is LinearVariance and isinstance(
+            prior_obj, PowerPrior
+        ):
             return _closed_form(e, variance_map, prior_obj.gamma)
-        return _numeric(e, variance_map, prior_obj)
+        return _numeric(e, variance_map, prior_obj, penalty)
 
 
-def _loss(e: Tensor, c: Tensor, variance: VarianceMap, prior: Prior) -> Tensor:
-    """Per-element focused L1 loss at the exact confidence ``c`` (inf where the prior is 0)."""
-    return e / variance(c) + variance.log_b(c) + prior.neg_log_prob(c)
+def _loss(e: Tensor, c: Tensor, variance: VarianceMap, prior: Prior, penalty: float) -> Tensor:
+    """Per-element focused L1 loss at the exact confidence ``c`` (inf where the prior is 0, and
+    at c = 0 and 1 when the logit is penalised)."""
+    value = e / variance(c) + variance.log_b(c) + prior.neg_log_prob(c)
+    if penalty != 0.0:  # not 0 * inf at the ends
+        value = value + 0.5 * penalty * torch.logit(c).square()
+    return value
 
 
-def _best_of(e: Tensor, candidates: Tensor, variance: VarianceMap, prior: Prior) -> Tensor:
+def _best_of(
+    e: Tensor, candidates: Tensor, variance: VarianceMap, prior: Prior, penalty: float
+) -> Tensor:
     """Pick, along the last dim, the candidate with the lowest loss; NaN candidates never win."""
-    values = _loss(e.unsqueeze(-1), candidates, variance, prior)
+    values = _loss(e.unsqueeze(-1), candidates, variance, prior, penalty)
     values = torch.where(torch.isnan(values), torch.full_like(values, math.inf), values)
     index = values.argmin(dim=-1, keepdim=True)
     return candidates.expand_as(values).gather(-1, index).squeeze(-1)
@@ -108,12 +130,12 @@ def _closed_form(e: Tensor, variance: LinearVariance, gamma: float) -> Tensor:
     roots = torch.where(inside, roots, torch.full_like(roots, math.nan))
     ends = torch.tensor([0.0, 1.0], dtype=e.dtype, device=e.device).expand(*e.shape, 2)
     candidates = torch.cat((ends, roots), dim=-1)
-    return _best_of(e, candidates, variance, PowerPrior(gamma))
+    return _best_of(e, candidates, variance, PowerPrior(gamma), 0.0)
 
 
-def _numeric(e: Tensor, variance: VarianceMap, prior: Prior) -> Tensor:
+def _numeric(e: Tensor, variance: VarianceMap, prior: Prior, penalty: float) -> Tensor:
     grid = torch.linspace(0.0, 1.0, _GRID_POINTS, dtype=e.dtype, device=e.device)
-    values = _loss(e.unsqueeze(-1), grid, variance, prior)
+    values = _loss(e.unsqueeze(-1), grid, variance, prior, penalty)
     values = torch.where(torch.isnan(values), torch.full_like(values, math.inf), values)
     best = values.argmin(dim=-1)
     step = 1.0 / (_GRID_POINTS - 1)
@@ -121,16 +143,16 @@ def _numeric(e: Tensor, variance: VarianceMap, prior: Prior) -> Tensor:
     hi = (best.to(e.dtype) * step + step).clamp(0.0, 1.0)
     x1 = hi - _INV_PHI * (hi - lo)
     x2 = lo + _INV_PHI * (hi - lo)
-    f1, f2 = _loss(e, x1, variance, prior), _loss(e, x2, variance, prior)
+    f1, f2 = _loss(e, x1, variance, prior, penalty), _loss(e, x2, variance, prior, penalty)
     for _ in range(_GOLDEN_STEPS):
         left = f1 < f2  # the minimum lies in [lo, x2], else in [x1, hi]
         lo, hi = torch.where(left, lo, x1), torch.where(left, x2, hi)
         kept_x, kept_f = torch.where(left, x1, x2), torch.where(left, f1, f2)
         new_x = torch.where(left, hi - _INV_PHI * (hi - lo), lo + _INV_PHI * (hi - lo))
-        new_f = _loss(e, new_x, variance, prior)
+        new_f = _loss(e, new_x, variance, prior, penalty)
         x1, f1 = torch.where(left, new_x, kept_x), torch.where(left, new_f, kept_f)
         x2, f2 = torch.where(left, kept_x, new_x), torch.where(left, kept_f, new_f)
     refined = 0.5 * (lo + hi)
     grid_best = grid[best]
     candidates = torch.stack((grid_best, refined), dim=-1)
-    return _best_of(e, candidates, variance, prior)
+    return _best_of(e, candidates, variance, prior, penalty)

@@ -21,6 +21,7 @@ from abc import ABC, abstractmethod
 import torch
 from torch import Tensor
 
+from ._checks import real_parameter
 from ._registry import Registry
 
 __all__ = [
@@ -98,7 +99,7 @@ class PowerPrior(Prior):
         gamma: exponent :math:`\gamma \ge 0`; ``0`` is :class:`UniformPrior`.
 
     Raises:
-        ValueError: if ``gamma < 0``.
+        ValueError: if ``gamma`` is negative or not finite.
 
     Example:
         >>> import torch
@@ -108,9 +109,7 @@ class PowerPrior(Prior):
     """
 
     def __init__(self, gamma: float = 1.0) -> None:
-        if not gamma >= 0:
-            raise ValueError(f"PowerPrior needs gamma >= 0, got gamma={gamma}")
-        self.gamma = float(gamma)
+        self.gamma = real_parameter(type(self).__name__, "gamma", gamma, at_least=0.0)
 
     @property
     def log_normalizer(self) -> float:
@@ -178,7 +177,7 @@ class BetaPrior(Prior):
         beta: :math:`\beta > 0`.
 
     Raises:
-        ValueError: unless both parameters are positive.
+        ValueError: unless both parameters are positive and finite.
 
     Example:
         >>> import torch
@@ -188,10 +187,8 @@ class BetaPrior(Prior):
     """
 
     def __init__(self, alpha: float = 2.0, beta: float = 1.0) -> None:
-        if not (alpha > 0 and beta > 0):
-            raise ValueError(f"BetaPrior needs alpha > 0 and beta > 0, got {alpha=}, {beta=}")
-        self.alpha = float(alpha)
-        self.beta = float(beta)
+        self.alpha = real_parameter("BetaPrior", "alpha", alpha, above=0.0)
+        self.beta = real_parameter("BetaPrior", "beta", beta, above=0.0)
 
     @property
     def log_normalizer(self) -> float:

@@ -18,6 +18,7 @@ from abc import ABC, abstractmethod
 import torch
 from torch import Tensor
 
+from ._checks import real_parameter
 from ._registry import Registry
 
 __all__ = [
@@ -82,7 +83,8 @@ class LinearVariance(VarianceMap):
             focused loss never amplifies an error beyond plain L1.
 
     Raises:
-        ValueError: if ``k <= 0`` or ``a <= k``.
+        ValueError: if ``k <= 0``, ``a <= k`` (also after rounding to float32), or either is
+            not finite.
 
     Example:
         >>> import torch
@@ -92,15 +94,16 @@ class LinearVariance(VarianceMap):
     """
 
     def __init__(self, k: float = 4.0, a: float = 5.0) -> None:
-        if not k > 0:
-            raise ValueError(f"LinearVariance needs k > 0, got k={k}")
-        if not a > k:
+        k = real_parameter("LinearVariance", "k", k, above=0.0)
+        a = real_parameter("LinearVariance", "a", a)
+        # In float32 too, where the loss is computed: a = 4.0000001 rounds to k = 4 there.
+        if not (a > k and _float32(a) - _float32(k) > 0):
             raise ValueError(
-                f"LinearVariance needs a > k so that b = a - k*c > 0 on [0, 1], got k={k}, a={a} "
-                "(the paper uses a >= k + 1)"
+                f"LinearVariance needs a > k so that b = a - k*c > 0 on [0, 1] (also in float32), "
+                f"got k={k}, a={a} (the paper uses a >= k + 1)"
             )
-        self.k = float(k)
-        self.a = float(a)
+        self.k = k
+        self.a = a
 
     @property
     def b_min(self) -> float:
@@ -137,7 +140,7 @@ class ExponentialVariance(VarianceMap):
         b_max: scale at zero confidence, :math:`b_{\max} > b_{\min}`.
 
     Raises:
-        ValueError: unless ``0 < b_min < b_max``.
+        ValueError: unless ``0 < b_min < b_max``, both finite.
 
     Example:
         >>> import torch
@@ -147,12 +150,14 @@ class ExponentialVariance(VarianceMap):
     """
 
     def __init__(self, b_min: float = 1.0, b_max: float = 5.0) -> None:
-        if not 0 < b_min < b_max:
+        b_min = real_parameter("ExponentialVariance", "b_min", b_min, above=0.0)
+        b_max = real_parameter("ExponentialVariance", "b_max", b_max)
+        if not b_min < b_max:
             raise ValueError(
                 f"ExponentialVariance needs 0 < b_min < b_max, got b_min={b_min}, b_max={b_max}"
             )
-        self._b_min = float(b_min)
-        self._b_max = float(b_max)
+        self._b_min = b_min
+        self._b_max = b_max
         self._log_b_max = math.log(b_max)
         self._slope = math.log(b_min) - math.log(b_max)
 
@@ -179,6 +184,10 @@ class ExponentialVariance(VarianceMap):
 
     def __repr__(self) -> str:
         return f"ExponentialVariance(b_min={self._b_min}, b_max={self._b_max})"
+
+
+def _float32(value: float) -> float:
+    return torch.tensor(value, dtype=torch.float32).item()
 
 
 _REGISTRY: Registry[VarianceMap] = Registry("variance map", VarianceMap)

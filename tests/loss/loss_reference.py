@@ -51,15 +51,18 @@ class SquarePrior(Prior):
 
 def reference_loss(
     pred, target, confidence=None, *, logits=None, mask=None, variance, prior,
-    squared=False, full=False, reduction="mean",
+    squared=False, full=False, reduction="mean", logit_penalty=0.01,
 ):
     """Autograd composition: the same math without fusion, chunking or sanitising tricks."""
     if logits is not None:
         c = torch.sigmoid(logits)
         nlp = prior.neg_log_prob(c, logits=logits)
+        logit = logits
     else:
         c = confidence
         nlp = prior.neg_log_prob(c)
+        eps = torch.finfo(c.dtype).eps
+        logit = torch.log(c.clamp(eps, 1 - eps)) - torch.log1p(-c.clamp(eps, 1 - eps))
     b = variance(c)
     valid = torch.isfinite(target)
     if mask is not None:
@@ -67,7 +70,7 @@ def reference_loss(
     safe_target = torch.where(valid, target, torch.zeros_like(target))
     diff = pred - safe_target
     data = diff.square() / (2 * b.square()) if squared else diff.abs() / b
-    loss = data + torch.log(b) + nlp
+    loss = data + torch.log(b) + nlp + 0.5 * logit_penalty * logit.square()
     if full:
         loss = loss + (0.5 * torch.log(torch.tensor(2 * torch.pi)) if squared
                        else torch.log(torch.tensor(2.0))).to(loss.dtype) + prior.log_normalizer

@@ -47,8 +47,9 @@ def test_known_values_l1_by_hand():
     pred = torch.tensor([0.0, 0.0, 2.0])
     target = torch.tensor([10.0, 0.1, 2.0])
     conf = torch.tensor([0.0, 1.0, 0.5])
-    out = FF.focused_l1_loss(pred, target, conf, prior=PowerPrior(1.0), reduction="none")
-    # b = 5, 1, 3;  -log c at c = 0 is evaluated at the clamped eps.
+    out = FF.focused_l1_loss(pred, target, conf, prior=PowerPrior(1.0), reduction="none",
+                             logit_penalty=0.0)
+    # the paper's loss. b = 5, 1, 3;  -log c at c = 0 is evaluated at the clamped eps.
     eps = torch.finfo(torch.float32).eps
     expected = torch.tensor([10 / 5 + math.log(5) - math.log(eps), 0.1, math.log(3) + math.log(2)])
     torch.testing.assert_close(out, expected)
@@ -57,7 +58,7 @@ def test_known_values_l1_by_hand():
 def test_known_values_l2_full_by_hand():
     out = FF.focused_l2_loss(
         torch.tensor([1.0]), torch.tensor([4.0]), torch.tensor([0.5]),
-        prior=PowerPrior(2.0), full=True,
+        prior=PowerPrior(2.0), full=True, logit_penalty=0.0,
     )
     b = 3.0  # 5 - 4 * 0.5
     expected = 9 / (2 * b * b) + math.log(b) - 2 * math.log(0.5) - math.log(3) + 0.5 * math.log(
@@ -234,8 +235,10 @@ def test_double_backward_is_refused():
 @given(st.integers(0, 2**31 - 1))
 def test_reduces_to_l1_and_half_mse(seed):
     pred, target, logits, _ = _inputs(shape=(3, 4), dtype=torch.float32, seed=seed)
-    kwargs = dict(logits=logits, variance=ConstantVariance(1.0), prior=UniformPrior())
-    torch.testing.assert_close(FocusedL1(variance=kwargs["variance"], prior=kwargs["prior"])(
+    kwargs = dict(logits=logits, variance=ConstantVariance(1.0), prior=UniformPrior(),
+                  logit_penalty=0.0)
+    torch.testing.assert_close(FocusedL1(variance=kwargs["variance"], prior=kwargs["prior"],
+                                         logit_penalty=0.0)(
         pred, target, logits=logits), F.l1_loss(pred, target))
     torch.testing.assert_close(FF.focused_l2_loss(pred, target, **kwargs),
                                0.5 * F.mse_loss(pred, target))
@@ -251,7 +254,7 @@ def test_full_l1_is_laplace_nll_plus_prior(seed, prior, vmap):
     c = torch.sigmoid(logits)
     b = vmap(c)
     got = FF.focused_l1_loss(pred, target, logits=logits, variance=vmap, prior=prior, full=True,
-                             reduction="none")
+                             reduction="none", logit_penalty=0.0)
     prior_dist = (torch.distributions.Beta(prior.alpha, prior.beta) if isinstance(prior, BetaPrior)
                   else torch.distributions.Beta(prior.gamma + 1.0, 1.0))
     want = -torch.distributions.Laplace(pred, b).log_prob(target) - prior_dist.log_prob(c)
@@ -264,7 +267,7 @@ def test_full_l2_is_gaussian_nll_plus_prior(seed, vmap):
     c = torch.sigmoid(logits)
     prior = PowerPrior(2.0)
     got = FF.focused_l2_loss(pred, target, logits=logits, variance=vmap, prior=prior, full=True,
-                             reduction="none")
+                             reduction="none", logit_penalty=0.0)
     gauss = nn.GaussianNLLLoss(full=True, eps=0.0, reduction="none")(pred, target, vmap(c) ** 2)
     want = gauss - torch.distributions.Beta(3.0, 1.0).log_prob(c)
     torch.testing.assert_close(got, want)

@@ -19,18 +19,20 @@ from focused_loss import (
 from focused_loss.optimum import _numeric
 
 
-def _loss_at(error: torch.Tensor, c: torch.Tensor, vmap, prior) -> torch.Tensor:
+def _loss_at(error: torch.Tensor, c: torch.Tensor, vmap, prior, penalty=0.0) -> torch.Tensor:
     """Per-element focused L1 at confidence c, through the public loss (float64)."""
     return FF.focused_l1_loss(
-        torch.zeros_like(error), error, c, variance=vmap, prior=prior, reduction="none"
+        torch.zeros_like(error), error, c, variance=vmap, prior=prior, reduction="none",
+        logit_penalty=penalty,
     )
 
 
 def test_paper_section_3_4_values():
     vmap = LinearVariance(k=4.0, a=5.0)
     e = torch.tensor([10.0, 0.1])
-    assert optimal_confidence(e, variance=vmap, prior=PowerPrior(0.0)).tolist() == [0.0, 1.0]
-    c = optimal_confidence(torch.tensor([10.0]), variance=vmap, prior=PowerPrior(1.0))
+    paper = dict(variance=vmap, logit_penalty=0.0)
+    assert optimal_confidence(e, prior=PowerPrior(0.0), **paper).tolist() == [0.0, 1.0]
+    c = optimal_confidence(torch.tensor([10.0]), prior=PowerPrior(1.0), **paper)
     torch.testing.assert_close(c, torch.tensor([25.0 / 60.0]))
     assert abs(c.item() - 0.42) < 0.005
 
@@ -38,7 +40,8 @@ def test_paper_section_3_4_values():
 def test_uniform_prior_interior_optimum():
     # gamma = 0: stationary point c = (a - e) / k, i.e. b(c*) = e, when it lies inside [0, 1].
     e = torch.tensor([2.0, 3.0, 4.5], dtype=torch.float64)
-    c = optimal_confidence(e, variance=LinearVariance(4.0, 5.0), prior=UniformPrior())
+    c = optimal_confidence(e, variance=LinearVariance(4.0, 5.0), prior=UniformPrior(),
+                           logit_penalty=0.0)
     torch.testing.assert_close(c, (5.0 - e) / 4.0)
 
 
@@ -52,7 +55,7 @@ def test_uniform_prior_interior_optimum():
 def test_closed_form_is_never_beaten(error, gamma, k, a_over_k, others):
     vmap, prior = LinearVariance(k=k, a=k * a_over_k), PowerPrior(gamma)
     e = torch.tensor([error], dtype=torch.float64)
-    c_star = optimal_confidence(e, variance=vmap, prior=prior)
+    c_star = optimal_confidence(e, variance=vmap, prior=prior, logit_penalty=0.0)
     assert 0.0 <= c_star.item() <= 1.0
     best = _loss_at(e, c_star, vmap, prior)
     trial = torch.tensor(others + [0.0, 1.0], dtype=torch.float64)
@@ -72,7 +75,7 @@ def test_closed_form_is_never_beaten(error, gamma, k, a_over_k, others):
 def test_numeric_solver_is_never_beaten_on_a_fine_grid(error, case):
     vmap, prior = case
     e = torch.tensor([error], dtype=torch.float64)
-    c_star = optimal_confidence(e, variance=vmap, prior=prior)
+    c_star = optimal_confidence(e, variance=vmap, prior=prior, logit_penalty=0.0)
     grid = torch.linspace(0.0, 1.0, 4001, dtype=torch.float64)
     # the solver uses the exact (unclamped) prior, so compare with the exact loss on the grid
     exact = e / vmap(grid) + vmap.log_b(grid) + prior.neg_log_prob(grid)
@@ -85,7 +88,8 @@ def test_numeric_solver_agrees_with_closed_form(gamma):
     vmap, prior = LinearVariance(4.0, 5.0), PowerPrior(gamma)
     e = torch.linspace(0.0, 20.0, 41, dtype=torch.float64)
     torch.testing.assert_close(
-        _numeric(e, vmap, prior), optimal_confidence(e, variance=vmap, prior=prior),
+        _numeric(e, vmap, prior, 0.0),
+        optimal_confidence(e, variance=vmap, prior=prior, logit_penalty=0.0),
         atol=1e-6, rtol=0,
     )
 
@@ -95,3 +99,28 @@ def test_shape_dtype_and_strings():
     c = optimal_confidence(e, variance="exponential", prior="beta")
     assert c.shape == e.shape and c.dtype == torch.float32 and not c.requires_grad
     assert torch.all((c >= 0) & (c <= 1))
+
+
+@given(st.floats(0.0, 30.0), st.sampled_from([0.0, 0.5, 1.0, 2.0]), st.sampled_from([1e-3, 1e-2]))
+def test_penalised_optimum_is_interior_and_never_beaten_on_a_logit_grid(error, gamma, penalty):
+    vmap, prior = LinearVariance(4.0, 5.0), PowerPrior(gamma)
+    e = torch.tensor([error], dtype=torch.float64)
+    c_star = optimal_confidence(e, variance=vmap, prior=prior, logit_penalty=penalty)
+    assert 0.0 < c_star.item() < 1.0
+    grid = torch.sigmoid(torch.linspace(-40.0, 40.0, 8001, dtype=torch.float64))
+    values = _loss_at(e.expand_as(grid), grid, vmap, prior, penalty)
+    assert _loss_at(e, c_star, vmap, prior, penalty).item() <= values.min().item() + 1e-7
+
+
+@pytest.mark.parametrize("gamma", [0.0, 0.5, 1.0, 2.0])
+def test_penalised_optimum_ranks_every_error(gamma):
+    # The paper's optimum is 1 for every e <= 1 + gamma / 4, so it cannot order those errors;
+    # with the ridge it strictly decreases, and optima in (0.3, 0.9) move by less than 0.03.
+    e = torch.linspace(0.0, 20.0, 201, dtype=torch.float64)
+    paper = optimal_confidence(e, prior=PowerPrior(gamma), logit_penalty=0.0)
+    ridge = optimal_confidence(e, prior=PowerPrior(gamma))
+    assert (paper[e <= 1.0 + gamma / 4.0] == 1.0).all()
+    assert (ridge.diff() < 0).all()
+    interior = (paper > 0.3) & (paper < 0.9)
+    assert interior.sum() > 10
+    assert (ridge[interior] - paper[interior]).abs().max() < 0.03
