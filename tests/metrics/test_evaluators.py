@@ -13,14 +13,16 @@ from focused_loss.metrics import (
     RegressionEvaluator,
     auc,
     optimal_auc,
+    oracle_auc,
     oracle_roc_curve,
     regression_metrics,
     roc_curve,
 )
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
-SCALARS = ("auc_avr", "auc_opt", "auc_opt_pooled", "auc_opt_empirical", "ratio", "ratio_pooled",
-           "error_rate", "error_rate_mean", "auc_pooled")
+SCALARS = ("auc_avr", "auc_opt", "auc_opt_pooled", "auc_opt_closed_form", "ratio",
+           "ratio_pooled", "ratio_closed_form", "error_rate", "error_rate_mean", "auc_pooled",
+           "saturated")
 
 
 def images(seed, count=6, size=(24, 32), device="cpu"):
@@ -60,12 +62,17 @@ def test_accumulated_equals_per_image_exact(device, convention):
     pooled_valid = mask & torch.isfinite(error)
     pooled = float((error[pooled_valid] > 1.0).double().mean())
     assert result["auc_avr"] == pytest.approx(np.mean(aucs), abs=1e-12)
-    assert result["auc_opt"] == pytest.approx(np.mean(opts), abs=1e-12)
-    assert result["auc_opt_empirical"] == pytest.approx(np.mean(empirical), abs=1e-12)
-    assert result["ratio"] == pytest.approx(np.mean(opts) / np.mean(aucs), abs=1e-12)
+    assert result["auc_opt"] == pytest.approx(np.mean(empirical), abs=1e-12)
+    assert result["auc_opt_closed_form"] == pytest.approx(np.mean(opts), abs=1e-12)
+    assert result["ratio"] == pytest.approx(np.mean(empirical) / np.mean(aucs), abs=1e-12)
+    assert result["ratio_closed_form"] == pytest.approx(np.mean(opts) / np.mean(aucs), abs=1e-12)
     assert result["error_rate"] == pytest.approx(pooled, abs=1e-12)
     assert result["error_rate_mean"] == pytest.approx(np.mean(eps), abs=1e-12)
-    assert result["auc_opt_pooled"] == pytest.approx(optimal_auc(pooled), abs=1e-12)
+    assert result["auc_opt_pooled"] == pytest.approx(
+        oracle_auc(pooled, convention=convention), abs=1e-12)
+    assert result["saturated"] == pytest.approx(
+        float(((conf == 1) & pooled_valid).sum()) / int(pooled_valid.sum()), abs=1e-12)
+    assert result["saturated"] > 0  # the block of logits at 30
     assert result["num_images"] == len(conf)
     assert result["num_pixels"] == int(pooled_valid.sum())
     assert result["densities"] == pytest.approx([k / 20 for k in range(1, 21)])
@@ -280,3 +287,15 @@ def test_regression_evaluator_skips_empty_images():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         ev.update(pred[0], target[0])  # a valid image: no warning
+
+
+def test_an_oracle_confidence_scores_ratio_one():
+    # The optimum and the achieved AUC cover the same densities; the paper's closed form over
+    # [0, 1] would put this oracle above 1.
+    g = torch.Generator().manual_seed(3)
+    error = torch.rand(4, 1, 40, 50, generator=g) * 10.0  # error rate 0.9 at 1 px
+    ev = ConfidenceEvaluator(threshold=1.0)
+    ev.update(1.0 - error / 10.0, error)  # confidence decreasing in the error
+    result = ev.compute()
+    assert result["ratio"] == pytest.approx(1.0, abs=1e-12)
+    assert result["ratio_closed_form"] > 1.0

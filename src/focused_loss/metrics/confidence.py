@@ -259,21 +259,60 @@ def optimal_auc(error_rate):
     return eps + ((1 - eps) * math.log(1 - eps) if eps < 1.0 else 0.0)
 
 
+def oracle_auc(error_rate, densities=None, *, convention: AucConvention = "densities"):
+    r"""AUC of the optimal (oracle) curve on the density grid that :func:`auc` integrates.
+
+    The oracle keeps the correct pixels first, so at density :math:`p` its error rate is
+    :math:`\max(0, p - (1 - \epsilon)) / p`; this is that curve's trapezoid area over the same
+    points and convention as an achieved AUC, so that an oracle's ratio is exactly 1 (up to the
+    rounding of ``p N`` to whole pixels). :func:`optimal_auc` is the paper's closed form over
+    :math:`[0, 1]`, which an oracle's grid AUC does not reach (its ratio would be up to 1.002).
+
+    Args:
+        error_rate: full-density error rate(s) in ``[0, 1]``, float or tensor.
+        densities, convention: as in :func:`auc`.
+
+    Returns:
+        float for a float, float64 tensor of ``error_rate``'s shape for a tensor.
+
+    Example:
+        >>> round(oracle_auc(0.5), 4), round(optimal_auc(0.5), 4)
+        (0.1653, 0.1534)
+    """
+    scalar = not isinstance(error_rate, Tensor)
+    eps = torch.as_tensor(error_rate, dtype=torch.float64)
+    if bool(((eps < 0) | (eps > 1) | torch.isnan(eps)).any()):
+        raise ValueError(f"error_rate must lie in [0, 1], got {error_rate}")
+    grid = _grid(densities, default_densities(eps.device), name="densities", low_open=True)
+    curve = (grid - (1 - eps.unsqueeze(-1))).clamp(min=0) / grid
+    value = auc(curve, grid, convention=convention)
+    return float(value) if scalar else value
+
+
 def auc_ratio(optimal, achieved):
     """The paper's ratio ``AUC_opt / AUC`` (higher is better, 1 for an oracle).
 
     ``0 / 0`` (no error at all) gives 1. Floats in, float out; tensors in, tensor out.
+
+    Raises:
+        ValueError: a NaN, infinite or negative AUC, or an optimum above the achieved AUC
+            (impossible when both cover the same densities: swapped arguments, or an optimum
+            from another convention).
     """
-    if isinstance(optimal, Tensor) or isinstance(achieved, Tensor):
-        optimal = torch.as_tensor(optimal, dtype=torch.float64)
-        achieved = torch.as_tensor(achieved, dtype=torch.float64, device=optimal.device)
-        if bool((achieved < 0).any()):
-            raise ValueError("AUC must be >= 0")
-        return torch.where(achieved > 0, optimal / achieved.clamp(min=1e-300),
-                           torch.ones_like(optimal))
-    if achieved < 0:
-        raise ValueError(f"AUC must be >= 0, got {achieved}")
-    return optimal / achieved if achieved > 0 else 1.0
+    as_tensor = isinstance(optimal, Tensor) or isinstance(achieved, Tensor)
+    opt = torch.as_tensor(optimal, dtype=torch.float64)
+    got = torch.as_tensor(achieved, dtype=torch.float64, device=opt.device)
+    if not bool((torch.isfinite(opt) & torch.isfinite(got)).all()):
+        raise ValueError(f"AUCs must be finite, got optimal={optimal}, achieved={achieved}")
+    if bool(((opt < 0) | (got < 0)).any()):
+        raise ValueError(f"AUCs must be >= 0, got optimal={optimal}, achieved={achieved}")
+    if bool((opt > got * (1 + 1e-9) + 1e-12).any()):
+        raise ValueError(
+            f"the optimal AUC cannot exceed the achieved one, got optimal={optimal}, "
+            f"achieved={achieved} (swapped arguments, or AUCs over different densities?)"
+        )
+    ratio = torch.where(got > 0, opt / got.clamp(min=1e-300), torch.ones_like(opt))
+    return ratio if as_tensor else float(ratio)
 
 
 def sparsification_curve(

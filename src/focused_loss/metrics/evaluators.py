@@ -27,6 +27,7 @@ from focused_loss.metrics.confidence import (
     auc_ratio,
     default_densities,
     optimal_auc,
+    oracle_auc,
     top_means,
 )
 from focused_loss.metrics.regression import absolute_errors, bad_key, check_thresholds
@@ -139,8 +140,9 @@ class ConfidenceEvaluator(_SummedState):
     r"""The paper's confidence metrics over a dataset, in fixed memory.
 
     Per image it records the exact tie-aware (``"average"``) AUC of :func:`roc_curve`, the
-    full-density error rate ``eps`` and the optimal AUC (closed form, and the empirical optimum
-    of the oracle ``-error``). Pooled over all pixels it keeps a histogram of
+    full-density error rate ``eps`` and the optimal AUC: the AUC of the oracle ``-error`` on the
+    same densities (so that an oracle's ratio is exactly 1), and the paper's closed form over
+    ``[0, 1]``. Pooled over all pixels it keeps a histogram of
     ``(confidence bin) -> (pixels, wrong pixels)`` from which it draws the whole-dataset ROC.
 
     Histogram: ``num_bins`` bins (default 65536) uniform in ``logit(c)`` on ``[-17, 17]``, so
@@ -155,11 +157,17 @@ class ConfidenceEvaluator(_SummedState):
     ``compute()`` returns floats / lists:
 
     - ``"auc_avr"``: mean per-image AUC (the paper's AUC_avr); ``"auc_opt"``: mean per-image
-      closed-form optimum; ``"ratio"``: ``auc_opt / auc_avr`` (the paper's ratio);
-    - ``"auc_opt_pooled"`` / ``"ratio_pooled"``: the same from the pooled error rate;
-      ``"auc_opt_empirical"``: mean per-image AUC of the oracle curve on the density grid;
+      AUC of the oracle on the same density grid; ``"ratio"``: ``auc_opt / auc_avr`` (the
+      paper's ratio, at most 1, exactly 1 for an oracle);
+    - ``"auc_opt_closed_form"`` / ``"ratio_closed_form"``: the same with the paper's closed form
+      :func:`optimal_auc` over ``[0, 1]`` (the values its tables print; an oracle's ratio comes
+      out up to 0.2 % above 1, since the grid's trapezoids fall short of the integral);
+    - ``"auc_opt_pooled"`` / ``"ratio_pooled"``: with :func:`oracle_auc` at the pooled error
+      rate;
     - ``"error_rate"``: pooled full-density error rate; ``"error_rate_mean"``: its per-image
       mean;
+    - ``"saturated"``: share of valid pixels whose confidence is exactly 0 or 1 (a saturated
+      sigmoid, whose ties no ranking can break);
     - ``"densities"``, ``"roc"`` (whole-dataset binned curve), ``"roc_bound"``,
       ``"auc_pooled"`` (AUC of ``"roc"``);
     - ``"num_images"``, ``"num_skipped"``, ``"num_pixels"``.
@@ -182,7 +190,7 @@ class ConfidenceEvaluator(_SummedState):
         >>> ev = ConfidenceEvaluator(threshold=1.0)
         >>> ev.update(torch.rand(2, 1, 8, 8), 2 * torch.rand(2, 1, 8, 8))
         >>> sorted(ev.compute())[:3]
-        ['auc_avr', 'auc_opt', 'auc_opt_empirical']
+        ['auc_avr', 'auc_opt', 'auc_opt_closed_form']
     """
 
     LOGIT_RANGE = 17.0
@@ -216,8 +224,8 @@ class ConfidenceEvaluator(_SummedState):
         }
 
     def _zero_state(self, device: torch.device) -> dict[str, Tensor]:
-        scalars = ("num_images", "num_skipped", "num_pixels", "num_wrong", "sum_auc",
-                   "sum_error_rate", "sum_auc_opt", "sum_auc_opt_empirical")
+        scalars = ("num_images", "num_skipped", "num_pixels", "num_wrong", "num_saturated",
+                   "sum_auc", "sum_error_rate", "sum_auc_opt", "sum_auc_opt_closed_form")
         state = {name: torch.zeros((), dtype=torch.float64, device=device) for name in scalars}
         for name in ("hist_count", "hist_wrong"):
             state[name] = torch.zeros(self.num_bins, dtype=torch.float64, device=device)
@@ -253,8 +261,8 @@ class ConfidenceEvaluator(_SummedState):
         per_image = {
             "sum_auc": auc(rates, grid, convention=self.convention),
             "sum_error_rate": eps,
-            "sum_auc_opt": optimal_auc(eps),
-            "sum_auc_opt_empirical": auc(oracle, grid, convention=self.convention),
+            "sum_auc_opt": auc(oracle, grid, convention=self.convention),
+            "sum_auc_opt_closed_form": optimal_auc(eps),
         }
         for name, values in per_image.items():
             state[name] += torch.where(seen, values, 0).sum().to(state[name].device)
@@ -263,6 +271,7 @@ class ConfidenceEvaluator(_SummedState):
         state["num_skipped"] += num_images - num_seen
         state["num_pixels"] += float(total.sum())
         state["num_wrong"] += float(num_wrong.sum())
+        state["num_saturated"] += float(((conf == 0) | (conf == 1)).logical_and_(valid).sum())
         # invalid pixels go to an extra bin pair, dropped below
         pairs = torch.where(valid, bins, self.num_bins).mul_(2).add_(wrong)
         pairs = torch.bincount(pairs, minlength=2 * self.num_bins + 2)[:-2]
@@ -298,17 +307,21 @@ class ConfidenceEvaluator(_SummedState):
         auc_avr = float(state["sum_auc"]) / num_images
         auc_opt = float(state["sum_auc_opt"]) / num_images
         error_rate = float(state["num_wrong"]) / float(state["num_pixels"])
-        auc_opt_pooled = optimal_auc(min(max(error_rate, 0.0), 1.0))
+        auc_opt_pooled = oracle_auc(min(max(error_rate, 0.0), 1.0), self.densities,
+                                    convention=self.convention)
+        auc_opt_closed_form = float(state["sum_auc_opt_closed_form"]) / num_images
         curve, bound = self.binned_curve()
         return {
             "auc_avr": auc_avr,
             "auc_opt": auc_opt,
+            "auc_opt_closed_form": auc_opt_closed_form,
             "auc_opt_pooled": auc_opt_pooled,
-            "auc_opt_empirical": float(state["sum_auc_opt_empirical"]) / num_images,
             "ratio": auc_ratio(auc_opt, auc_avr),
-            "ratio_pooled": auc_ratio(auc_opt_pooled, auc_avr),
+            "ratio_closed_form": auc_opt_closed_form / auc_avr if auc_avr > 0 else 1.0,
+            "ratio_pooled": auc_opt_pooled / auc_avr if auc_avr > 0 else 1.0,
             "error_rate": error_rate,
             "error_rate_mean": float(state["sum_error_rate"]) / num_images,
+            "saturated": float(state["num_saturated"]) / float(state["num_pixels"]),
             "densities": self.densities.tolist(),
             "roc": curve.tolist(),
             "roc_bound": bound.tolist(),
