@@ -110,13 +110,15 @@ _LOSSES: dict[str, _LossEntry] = {
     "l1": _LossEntry(lambda loss, reduction: MaskedL1(reduction=reduction), confidence=False),
     "focused-l1": _LossEntry(
         lambda loss, reduction: FocusedL1(
-            variance=LinearVariance(k=loss.k, a=loss.a), prior=_prior(loss), reduction=reduction
+            variance=LinearVariance(k=loss.k, a=loss.a), prior=_prior(loss), reduction=reduction,
+            logit_penalty=loss.logit_penalty,
         ),
         confidence=True,
     ),
     "focused-l2": _LossEntry(
         lambda loss, reduction: FocusedL2(
-            variance=LinearVariance(k=loss.k, a=loss.a), prior=_prior(loss), reduction=reduction
+            variance=LinearVariance(k=loss.k, a=loss.a), prior=_prior(loss), reduction=reduction,
+            logit_penalty=loss.logit_penalty,
         ),
         confidence=True,
     ),

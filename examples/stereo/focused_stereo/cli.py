@@ -1,4 +1,4 @@
-"""The ``focused-stereo`` command: train, evaluate, predict, demo, reproduce.
+"""The ``focused-stereo`` command: train, evaluate, predict, demo, reproduce, study.
 
 Every subcommand has ``--help``. Errors caused by the input (a missing or damaged checkpoint,
 an unknown config key or preset, a dataset folder without the expected layout...) print one line,
@@ -139,6 +139,30 @@ def _reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _study(args: argparse.Namespace) -> int:
+    from focused_stereo.study import STUDY_GAMMAS, run_study
+
+    out = Path(args.out)
+    study = run_study(out, budget=args.budget, seeds=args.seeds, jobs=args.jobs,
+                      gammas=tuple(args.gamma) if args.gamma else STUDY_GAMMAS,
+                      iterations=args.iterations, pretrain_iterations=args.pretrain_iterations,
+                      test_images=args.test_images,
+                      output=Path(args.json) if args.json else None)
+    verdicts = study["summary"]["verdicts"]
+    for protocol, outcome in verdicts["focused_improves_epe"].items():
+        print(f"focused loss lowers EPE ({protocol} protocol): "
+              + ", ".join(f"{label}: {v}" for label, v in outcome.items()))
+    if "gamma0_best_confidence" in verdicts:
+        best = verdicts["gamma0_best_confidence"]["verdict"]
+        print(f"gamma = 0 gives the best confidence: {best}")
+    ensemble = verdicts["ensemble_beats_both_members"]
+    print(f"the ensemble beats both its members: {ensemble['verdict']} "
+          f"({ensemble['wins']} of {ensemble['of']} cases)")
+    print(f"wrote {Path(args.json) if args.json else out / 'study.json'} "
+          f"in {study['budget']['wall_seconds']:.0f} s")
+    return 0
+
+
 # -- parser ----------------------------------------------------------------------------------
 def _common(parser: argparse.ArgumentParser, *, device: bool = True,
             threads: int | None = None) -> None:
@@ -267,6 +291,32 @@ def build_parser() -> argparse.ArgumentParser:
                         "the FlyingThings3D test split for paper)")
     _common(p)
     p.set_defaults(func=_reproduce)
+
+    p = commands.add_parser(
+        "study", help="the paper's claims tested over seeds (CPU, FlyingShapes)",
+        description="For each seed: pretrain an L1 model, fine-tune from it the L1 baseline and "
+                    "the focused loss for each gamma, evaluate all of them and the pretrained "
+                    "model; then report means, paired differences with 95 %% t intervals over "
+                    "seeds and a verdict per claim, for the paper's protocol (against the "
+                    "pretrained model) and the fair one (against the equally fine-tuned "
+                    "baseline). An interrupted study continues where it stopped.")
+    p.add_argument("--budget", default="default", help="CPU budget: default or quick")
+    p.add_argument("--seeds", type=int, default=3, metavar="N", help="seeds 0..N-1 (default 3)")
+    p.add_argument("--jobs", type=int, default=2, metavar="N",
+                   help="runs side by side, one thread each (default 2)")
+    p.add_argument("--gamma", type=float, action="append", metavar="G",
+                   help="gamma of the focused models (repeatable; default 0 0.5 1 2)")
+    p.add_argument("--out", default="runs/study", metavar="DIR",
+                   help="run folders (default runs/study)")
+    p.add_argument("--json", metavar="FILE", help="the study's JSON (default OUT/study.json)")
+    p.add_argument("--iterations", type=int, metavar="N",
+                   help="fine-tuning steps instead of the budget's (smoke tests)")
+    p.add_argument("--pretrain-iterations", type=int, metavar="N",
+                   help="pretraining steps instead of the budget's (smoke tests)")
+    p.add_argument("--test-images", type=int, metavar="N",
+                   help="held-out scenes instead of the budget's")
+    _common(p, device=False, threads=1)
+    p.set_defaults(func=_study)
     return parser
 
 

@@ -25,6 +25,8 @@ from typing import Any, Union, get_args, get_origin, get_type_hints
 
 import yaml
 
+from focused_loss import BetaPrior, FocusedL1, LinearVariance, PowerPrior
+from focused_loss.functional import DEFAULT_LOGIT_PENALTY
 from focused_stereo.errors import ConfigError
 
 __all__ = [
@@ -122,6 +124,9 @@ class LossConfig:
         k: slope of the variance map ``b(c) = a - k * c``.
         a: intercept of the variance map (``a > k`` keeps ``b > 0``).
         alpha, beta: parameters of the ``"beta"`` prior ``p(c) ~ c**(alpha-1) (1-c)**(beta-1)``.
+        logit_penalty: weight of the focused losses' ridge on the confidence logit, which keeps
+            the confidence from saturating (``0``: the paper's loss exactly; see
+            :func:`focused_loss.functional.focused_l1_loss`).
         weight_schedule: ``[step, weights]`` pairs, weights finest scale first; from ``step`` on
             (until the next pair) the scales are weighted by ``weights``. The first step is 0.
     """
@@ -133,6 +138,7 @@ class LossConfig:
     a: float = 5.0
     alpha: float = 2.0
     beta: float = 1.0
+    logit_penalty: float = DEFAULT_LOGIT_PENALTY
     weight_schedule: list[tuple[int, list[float]]] = field(
         default_factory=lambda: [(step, list(w)) for step, w in PAPER_WEIGHT_SCHEDULE]
     )
@@ -427,6 +433,22 @@ def save_config(cfg: TrainConfig, path: Path) -> None:
     path.write_text(yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
 
 
+def _check_loss_parts(loss: LossConfig) -> None:
+    """Builds the loss's parts once, so each value is checked by the rule of the object that
+    uses it (the library's constructors), not by a copy of that rule here."""
+    parts = (
+        ("loss.k, loss.a", lambda: LinearVariance(k=loss.k, a=loss.a)),
+        ("loss.gamma", lambda: PowerPrior(gamma=loss.gamma)),
+        ("loss.alpha, loss.beta", lambda: BetaPrior(alpha=loss.alpha, beta=loss.beta)),
+        ("loss.logit_penalty", lambda: FocusedL1(logit_penalty=loss.logit_penalty)),
+    )
+    for keys, build in parts:
+        try:
+            build()
+        except (TypeError, ValueError) as error:
+            raise ConfigError(f"config key {keys}: {error}") from None
+
+
 def _check(condition: bool, key: str, requirement: str, value: Any) -> None:
     if not condition:
         raise ConfigError(f"config key '{key}' must be {requirement}, got {value!r}")
@@ -458,15 +480,7 @@ def _validate(cfg: TrainConfig) -> None:
         ">= 0",
         cfg.model.max_displacement,
     )
-    _check(
-        math.isfinite(loss.gamma) and loss.gamma >= 0, "loss.gamma", "finite and >= 0", loss.gamma
-    )
-    _check(math.isfinite(loss.k) and loss.k >= 0, "loss.k", "finite and >= 0", loss.k)
-    _check(
-        math.isfinite(loss.a) and loss.a > loss.k, "loss.a", f"finite and > loss.k={loss.k}", loss.a
-    )
-    _check(loss.alpha > 0, "loss.alpha", "> 0", loss.alpha)
-    _check(loss.beta > 0, "loss.beta", "> 0", loss.beta)
+    _check_loss_parts(loss)
     schedule = loss.weight_schedule
     _check(
         len(schedule) > 0 and schedule[0][0] == 0,

@@ -37,7 +37,12 @@ from focused_stereo.build import uses_confidence
 from focused_stereo.checkpoint import load_model
 from focused_stereo.config import TrainConfig
 from focused_stereo.datasets import KITTI2015, FlyingThings3D, Middlebury2014, StereoSample
-from focused_stereo.distributed import DistContext, all_gather_objects, resolve_device
+from focused_stereo.distributed import (
+    DistContext,
+    all_gather_objects,
+    all_reduce_sum,
+    resolve_device,
+)
 from focused_stereo.ensemble import confidence_guided_ensemble
 from focused_stereo.errors import ConfigError, DatasetError
 from focused_stereo.flying_shapes import FlyingShapes
@@ -142,6 +147,9 @@ class _Row:
     confidence_source: str | None
     disparity: DisparityEvaluator = field(default_factory=DisparityEvaluator)
     confidence: ConfidenceEvaluator | None = None
+    # Per kind of pixel (REGIONS): [pixels, summed error, summed confidence], float64 sums.
+    regions: Tensor = field(default_factory=lambda: torch.zeros(len(REGIONS), 3,
+                                                                dtype=torch.float64))
 
 
 @dataclass
@@ -163,6 +171,49 @@ def _context() -> DistContext:
                            world_size=torch.distributed.get_world_size(),
                            local_rank=int(os.environ.get("LOCAL_RANK", 0)))
     return DistContext()
+
+
+#: Kinds of pixel that a test set marks in ``meta`` (FlyingShapes does): each valid pixel is
+#: "occluded", else "textureless", else "ordinary".
+REGIONS = ("occluded", "textureless", "ordinary")
+
+
+def _region_masks(meta: Mapping, valid: Tensor) -> list[Tensor] | None:
+    if not all(isinstance(meta.get(name), Tensor) for name in REGIONS[:2]):
+        return None
+    occluded = meta["occluded"][None].to(valid.device) & valid
+    textureless = meta["textureless"][None].to(valid.device) & valid & ~occluded
+    return [occluded, textureless, valid & ~occluded & ~textureless]
+
+
+def _region_sums(masks: list[Tensor], error: Tensor, confidence: Tensor | None) -> Tensor:
+    sums = []
+    for mask in masks:
+        weight = mask.double()
+        conf = 0.0 if confidence is None else float((confidence.double() * weight).sum())
+        sums.append([float(weight.sum()), float((error.double() * weight).sum()), conf])
+    return torch.tensor(sums, dtype=torch.float64)
+
+
+def _region_metrics(sums: Tensor, has_confidence: bool) -> dict | None:
+    """EPE and mean confidence per kind of pixel, and the mean confidence of the hard pixels
+    (occluded or textureless) over that of the ordinary ones."""
+    if not bool(sums[:, 0].sum() > 0):
+        return None
+    result: dict = {}
+    for name, (pixels, error, conf) in zip(REGIONS, sums.tolist(), strict=True):
+        result[name] = {
+            "pixels": int(pixels),
+            "epe": error / pixels if pixels else None,
+            "mean_confidence": conf / pixels if pixels and has_confidence else None,
+        }
+    hard = sums[:2].sum(0).tolist()
+    ordinary = sums[2].tolist()
+    ratio = None
+    if has_confidence and hard[0] > 0 and ordinary[0] > 0 and ordinary[2] > 0:
+        ratio = (hard[2] / hard[0]) / (ordinary[2] / ordinary[0])
+    result["hard_over_ordinary_confidence"] = ratio
+    return result
 
 
 def _absolute_error(disparity: Tensor, target: Tensor, valid: Tensor) -> Tensor:
@@ -332,10 +383,15 @@ def _make_rows(loaded: list[_Model], baseline: _Model | None, *, threshold: floa
 
 
 def _update(row: _Row, disparity: Tensor, confidence: Tensor | None, sample_gt: Tensor,
-            valid: Tensor, obj_map: Tensor | None) -> None:
+            valid: Tensor, obj_map: Tensor | None, regions: list[Tensor] | None) -> None:
     row.disparity.update(disparity, sample_gt, valid, obj_map)
-    if row.confidence is not None and confidence is not None:
-        row.confidence.update(confidence, _absolute_error(disparity, sample_gt, valid), mask=valid)
+    error = _absolute_error(disparity, sample_gt, valid)
+    if row.confidence is None:
+        confidence = None
+    elif confidence is not None:
+        row.confidence.update(confidence, error, mask=valid)
+    if regions is not None:
+        row.regions += _region_sums(regions, error, confidence)
 
 
 def _evaluate_pair(sample: StereoSample, loaded: list[_Model], rows: dict[str, _Row],
@@ -347,16 +403,17 @@ def _evaluate_pair(sample: StereoSample, loaded: list[_Model], rows: dict[str, _
     valid = sample.valid[None].to(device)
     obj_map = sample.meta.get("obj_map")
     obj_map = obj_map[None].to(device) if isinstance(obj_map, Tensor) else None
+    regions = _region_masks(sample.meta, valid)
     predictions = {}
     for model in loaded:
         prediction, consistency = predict_pair(model.module, left, right, resolution=resolution,
                                                lrc=lrc)
         predictions[model.name] = prediction
         _update(rows[model.name], prediction.disparity.float(), prediction.confidence, target,
-                valid, obj_map)
+                valid, obj_map, regions)
         if lrc:
             _update(rows[f"{model.name} + LRC"], prediction.disparity.float(), consistency,
-                    target, valid, obj_map)
+                    target, valid, obj_map, regions)
     if baseline is not None:
         fallback = predictions[baseline.name].disparity
         for model in loaded:
@@ -365,7 +422,7 @@ def _evaluate_pair(sample: StereoSample, loaded: list[_Model], rows: dict[str, _
                 own = predictions[model.name]
                 ensembled = confidence_guided_ensemble(own.disparity, own.confidence, fallback,
                                                        fraction=fraction)
-                _update(rows[name], ensembled.float(), None, target, valid, obj_map)
+                _update(rows[name], ensembled.float(), None, target, valid, obj_map, regions)
     return [PanelRow(m.name, predictions[m.name].disparity[0].cpu(),
                      None if predictions[m.name].confidence is None
                      else predictions[m.name].confidence[0].cpu())
@@ -393,6 +450,7 @@ def _merge_across_ranks(rows: dict[str, _Row], ctx: DistContext) -> None:
             row.disparity.merge(other)
         if row.confidence is not None:
             row.confidence.all_reduce()
+        row.regions = all_reduce_sum(row.regions, ctx)
 
 
 def _metrics(rows: dict[str, _Row], *, dataset_name: str, resolution: tuple[int, int] | None,
@@ -408,6 +466,9 @@ def _metrics(rows: dict[str, _Row], *, dataset_name: str, resolution: tuple[int,
             "auc_avr": confidence["auc_avr"] if confidence else None,
             "auc_opt": confidence["auc_opt"] if confidence else None,
             "ratio": confidence["ratio"] if confidence else None,
+            "saturated": confidence["saturated"] if confidence else None,
+            "top5_error_rate": confidence["roc"][0] if confidence else None,
+            "regions": _region_metrics(row.regions, confidence is not None),
             "checkpoint": row.checkpoint,
             **row.info,
             "confidence": row.confidence_source,

@@ -1,7 +1,8 @@
 """Writers of an evaluation's results: ``metrics.json`` and ``report.md``.
 
 The Markdown table follows the layout of the paper's Table 1 (Method, gamma, AUC_opt, AUC_avr,
-ratio, EPE, 1/3/5 px error) with KITTI's D1-all appended (and D1-bg / D1-fg when present).
+ratio, EPE, 1/3/5 px error) with the share of saturated confidences (exactly 0 or 1) after the
+ratio and KITTI's D1-all appended (and D1-bg / D1-fg when present).
 Every file is written atomically (temporary file, then rename), so an interrupted or failed run
 never leaves a half-written report over an earlier complete one.
 """
@@ -24,6 +25,7 @@ _COLUMNS = (
     ("AUC_opt", "auc_opt"),
     ("AUC_avr", "auc_avr"),
     ("ratio", "ratio"),
+    ("saturated", "saturated"),
     ("EPE", "epe"),
     ("1px Error", "bad1"),
     ("3px Error", "bad3"),
@@ -70,7 +72,7 @@ def format_table(models: Mapping[str, Mapping]) -> str:
 
     Example:
         >>> print(format_table({"baseline": {"epe": 1.5, "bad1": 0.2}}).splitlines()[2])
-        | baseline | - | - | - | - | 1.5000 | 0.2000 | - | - | - |
+        | baseline | - | - | - | - | - | 1.5000 | 0.2000 | - | - | - |
     """
     columns = list(_COLUMNS)
     if any(entry.get(key) is not None for entry in models.values() for _, key in _KITTI_COLUMNS):

@@ -70,7 +70,7 @@ def test_evaluate_writes_metrics_report_roc_and_panels(runs, tmp_path, capsys):
         "--no-progress", "--device", "cpu",
     ])
     assert code == 0
-    assert "| Method | γ | AUC_opt | AUC_avr | ratio | EPE |" in capsys.readouterr().out
+    assert "| Method | γ | AUC_opt | AUC_avr | ratio | saturated | EPE |" in capsys.readouterr().out
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["dataset"] == "flying-shapes" and metrics["resolution"] is None
     assert metrics["num_images"] == 2

@@ -19,8 +19,8 @@ from focused_stereo.predict import parse_resolution, resize_prediction
 from focused_stereo.report import format_table, write_metrics_json, write_report
 from PIL import Image
 
-PAPER_HEADER = ("| Method | γ | AUC_opt | AUC_avr | ratio | EPE | 1px Error | 3px Error | "
-                "5px Error | D1-all |")
+PAPER_HEADER = ("| Method | γ | AUC_opt | AUC_avr | ratio | saturated | EPE | 1px Error | "
+                "3px Error | 5px Error | D1-all |")
 
 
 def test_table_has_the_papers_columns_and_dashes_for_missing_values():
@@ -34,8 +34,9 @@ def test_table_has_the_papers_columns_and_dashes_for_missing_values():
     }
     lines = format_table(models).splitlines()
     assert lines[0] == PAPER_HEADER
-    assert lines[2] == "| baseline | - | - | - | - | 1.6689 | 0.1960 | 0.0784 | 0.0524 | 0.0700 |"
-    assert lines[3].startswith("| focused γ=0 | 0 | 0.0106 | 0.0478 | 0.2218 | 1.4436 |")
+    assert lines[2] == ("| baseline | - | - | - | - | - | 1.6689 | 0.1960 | 0.0784 | 0.0524 "
+                        "| 0.0700 |")
+    assert lines[3].startswith("| focused γ=0 | 0 | 0.0106 | 0.0478 | 0.2218 | - | 1.4436 |")
     assert len(lines) == 4
 
 

@@ -1,0 +1,342 @@
+"""The reproduction study: the paper's claims tested over seeds, on a CPU budget.
+
+For every seed the study pretrains an L1 DispFullNet, fine-tunes from it the L1 baseline and the
+focused L1 loss for each gamma (the same steps for all), and evaluates them together with the
+pretrained model itself on the same held-out FlyingShapes scenes, with the left-right-consistency
+confidence and the confidence-guided ensemble. Two comparisons follow:
+
+* **paper protocol**: focused models against the pretrained model, which got no further training
+  (the paper compared its fine-tuned models with the released DispFullNet);
+* **fair protocol**: focused models against the L1 baseline fine-tuned for the same steps.
+
+Differences are paired by seed (same pretrained weights, same test scenes), with a two-sided 95 %
+Student t interval over seeds. Each claim gets a verdict: "holds" when the interval lies on the
+claimed side of 0, "does not hold" when it lies on the other side, "undecided" when it contains 0.
+
+Every run goes into ``out/seed<S>/<model>``; an interrupted study continues where it stopped
+(finished runs are resumed, which trains no further, and finished evaluations are reused).
+Independent runs go side by side in ``jobs`` processes of one PyTorch thread each.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing
+import statistics
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from focused_stereo.config import load_config
+from focused_stereo.errors import ConfigError
+from focused_stereo.evaluate import build_test_set, evaluate
+from focused_stereo.report import atomic_write_text
+from focused_stereo.reproduce import CPU_BUDGETS, CpuBudget, GridRun, ablation_grid
+from focused_stereo.train import train
+
+__all__ = ["STUDY_GAMMAS", "run_study", "summarize"]
+
+STUDY_GAMMAS = (0.0, 0.5, 1.0, 2.0)
+PRESET = "cpu-small"
+METRICS = ("epe", "bad1", "bad3", "bad5", "auc_avr", "auc_random", "ratio", "lrc_ratio",
+           "saturated", "top5_error_rate", "ensemble_epe", "hard_over_ordinary_confidence")
+#: The paper's Table 1 (FlyingThings3D): focused models fine-tuned from DispFullNet (EPE 1.6689).
+PAPER_TABLE1 = {
+    "reference_epe": 1.6689,
+    "epe": {0.0: 1.4436, 0.5: 1.4387, 1.0: 1.3945, 2.0: 1.4322, 5.0: 1.4274},
+    "ratio": {0.0: 0.2218, 0.5: 0.2003, 1.0: 0.1599, 2.0: 0.1846, 5.0: 0.1509},
+}
+
+
+@dataclass(frozen=True)
+class _Task:
+    """One training run: where it goes and the overrides of the preset."""
+
+    run_dir: Path
+    overrides: tuple[str, ...]
+
+
+def _train_task(task: _Task) -> tuple[str, float]:
+    cfg = load_config(PRESET, overrides=list(task.overrides))
+    resume = (task.run_dir / "checkpoints" / "last.pt").exists()
+    start = time.perf_counter()
+    result = train(cfg, task.run_dir, resume=resume, progress=False)
+    return str(result.checkpoint), time.perf_counter() - start
+
+
+def _one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+class _Runner:
+    """Runs tasks inline (``jobs == 1``) or in a pool of one-thread processes."""
+
+    def __init__(self, jobs: int) -> None:
+        self._pool = None
+        if jobs > 1:
+            self._pool = ProcessPoolExecutor(
+                max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+                initializer=_one_thread)
+
+    def submit(self, fn: Callable, *args) -> Future:
+        if self._pool is not None:
+            return self._pool.submit(fn, *args)
+        future: Future = Future()
+        future.set_result(fn(*args))
+        return future
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(cancel_futures=True)
+
+
+def _label(model: str, gamma: float | None) -> str:
+    return model if gamma is None else f"focused γ={gamma:g}"
+
+
+def _evaluate_seed(seed: int, checkpoints: dict[str, str], test_overrides: tuple[str, ...],
+                   out_dir: Path) -> dict:
+    cached = out_dir / "metrics.json"
+    if cached.exists():
+        return json.loads(cached.read_text())
+    cfg = load_config(PRESET, overrides=list(test_overrides))
+    models = {name: Path(path) for name, path in checkpoints.items()}
+    return evaluate(models, build_test_set("flying-shapes", None, cfg),
+                    dataset_name="flying-shapes (held-out test scenes)",
+                    ensemble_with=models["baseline"], lrc=True, device="cpu", out_dir=out_dir,
+                    num_panels=2, title=f"Reproduction study, seed {seed}", progress=False)
+
+
+def _runs_of_seed(seed: int, metrics: dict, gammas: Sequence[float],
+                  seconds: dict[str, float]) -> list[dict]:
+    models = metrics["models"]
+    runs = []
+    members = [("pretrained", None), ("baseline", None), *[("focused", g) for g in gammas]]
+    for model, gamma in members:
+        name = _label(model, gamma)
+        entry = models[name]
+        ensemble = models.get(f"{name} + ensemble")
+        regions = entry.get("regions") or {}
+        runs.append({
+            "model": model,
+            "gamma": gamma,
+            "seed": seed,
+            **{key: entry[key] for key in ("epe", "bad1", "bad3", "bad5")},
+            **{key: entry.get(key) for key in ("auc_avr", "auc_random", "ratio", "saturated",
+                                               "top5_error_rate", "error_rate")},
+            "lrc_ratio": models[f"{name} + LRC"]["ratio"],
+            "ensemble_epe": ensemble["epe"] if ensemble else None,
+            "regions": {kind: regions.get(kind) for kind in ("occluded", "textureless",
+                                                             "ordinary")},
+            "hard_over_ordinary_confidence": regions.get("hard_over_ordinary_confidence"),
+            "train_seconds": seconds.get(name),
+        })
+    return runs
+
+
+def run_study(
+    out_dir: Path,
+    *,
+    budget: str = "default",
+    seeds: int = 3,
+    gammas: Sequence[float] = STUDY_GAMMAS,
+    jobs: int = 2,
+    iterations: int | None = None,
+    pretrain_iterations: int | None = None,
+    test_images: int | None = None,
+    output: Path | None = None,
+) -> dict:
+    """Runs (or continues) the study into ``out_dir`` and writes its JSON; returns it.
+
+    Args:
+        out_dir: run folders ``seed<S>/pretrain``, ``seed<S>/<model>`` and ``seed<S>/eval``.
+        budget: a name of :data:`~focused_stereo.reproduce.CPU_BUDGETS`.
+        seeds: seeds ``0 .. seeds - 1`` (``train.seed`` of every run of that seed).
+        gammas: the focused models' gammas.
+        jobs: runs side by side, one process of one thread each (1: in this process).
+        iterations, pretrain_iterations, test_images: replace the budget's (smoke tests).
+        output: the JSON file; default ``out_dir/study.json``.
+
+    Raises:
+        ConfigError: an unknown budget, fewer than 2 seeds, or ``jobs < 1``.
+    """
+    if budget not in CPU_BUDGETS:
+        raise ConfigError(f"unknown budget '{budget}'; available: {', '.join(CPU_BUDGETS)}")
+    if seeds < 2:
+        raise ConfigError(f"a study needs at least 2 seeds for an interval, got {seeds}")
+    if jobs < 1:
+        raise ConfigError(f"--jobs must be >= 1, got {jobs}")
+    spec: CpuBudget = CPU_BUDGETS[budget]
+    out_dir = Path(out_dir)
+    pretrain_steps = pretrain_iterations or spec.pretrain_iterations
+    finetune_steps = iterations or spec.iterations
+    phase = dict(test_images=test_images, device="cpu")
+    grid: list[GridRun] = ablation_grid(gammas)
+    test_overrides = (*spec.overrides(iterations=finetune_steps, **phase), "train.seed=0")
+    start = time.perf_counter()
+    runner = _Runner(jobs)
+    try:
+        pretrains = {
+            seed: runner.submit(_train_task, _Task(
+                out_dir / f"seed{seed}" / "pretrain",
+                (*spec.overrides(iterations=pretrain_steps, pretrain=True, **phase),
+                 "loss.name=l1", f"train.seed={seed}")))
+            for seed in range(seeds)
+        }
+        finetunes: dict[int, dict[str, Future]] = {}
+        for seed, future in pretrains.items():
+            checkpoint, _ = future.result()
+            finetunes[seed] = {
+                run.name: runner.submit(_train_task, _Task(
+                    out_dir / f"seed{seed}" / run.folder,
+                    (*spec.overrides(iterations=finetune_steps, **phase), *run.overrides,
+                     f"train.init_from={checkpoint}", f"train.seed={seed}")))
+                for run in grid
+            }
+        evaluations, seconds = {}, {}
+        for seed in range(seeds):
+            checkpoint, pretrain_seconds = pretrains[seed].result()
+            checkpoints = {"pretrained": checkpoint}
+            seconds[seed] = {"pretrained": pretrain_seconds}
+            for run in grid:
+                path, run_seconds = finetunes[seed][run.name].result()
+                name = "baseline" if run.name.startswith("baseline") else run.name
+                checkpoints[name] = path
+                seconds[seed][name] = run_seconds
+            evaluations[seed] = runner.submit(_evaluate_seed, seed, checkpoints, test_overrides,
+                                              out_dir / f"seed{seed}" / "eval")
+        runs = [run for seed in range(seeds)
+                for run in _runs_of_seed(seed, evaluations[seed].result(), gammas, seconds[seed])]
+    finally:
+        runner.close()
+    study = {
+        "budget": {"name": budget, "pretrain_iterations": pretrain_steps,
+                   "iterations": finetune_steps,
+                   "test_images": spec.test_images if test_images is None else test_images,
+                   "jobs": jobs, "wall_seconds": round(time.perf_counter() - start, 1)},
+        "seeds": list(range(seeds)),
+        "gammas": list(gammas),
+        "runs": runs,
+        "summary": summarize(runs),
+        "paper_table1": PAPER_TABLE1,
+    }
+    output = out_dir / "study.json" if output is None else Path(output)
+    atomic_write_text(output, json.dumps(study, indent=1, ensure_ascii=False) + "\n")
+    return study
+
+
+# -- statistics -------------------------------------------------------------------------------
+
+# Two-sided 95 % quantiles of Student's t for 1..10 degrees of freedom.
+_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228)
+
+
+def t_quantile_975(df: int) -> float:
+    """The 97.5 % quantile of Student's t (a table to 10 degrees of freedom, then the
+    Cornish-Fisher expansion, within 0.002)."""
+    if df < 1:
+        raise ValueError(f"degrees of freedom must be >= 1, got {df}")
+    if df <= len(_T975):
+        return _T975[df - 1]
+    z = 1.959964
+    return z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+
+
+def _interval(values: Sequence[float]) -> dict:
+    n = len(values)
+    mean = statistics.fmean(values)
+    std = statistics.stdev(values) if n > 1 else math.nan
+    half = t_quantile_975(n - 1) * std / math.sqrt(n) if n > 1 else math.nan
+    return {"mean": mean, "std": std, "n": n, "ci95": [mean - half, mean + half]}
+
+
+def _verdict(interval: dict, *, better_below: bool) -> str:
+    low, high = interval["ci95"]
+    if better_below:
+        return "holds" if high < 0 else "does not hold" if low > 0 else "undecided"
+    return "holds" if low > 0 else "does not hold" if high < 0 else "undecided"
+
+
+def summarize(runs: Sequence[dict]) -> dict:
+    """Mean, standard deviation and 95 % t interval over seeds of every model and metric;
+    paired differences against each protocol's reference; verdicts per claim.
+
+    Computed from ``runs`` alone (the ``"runs"`` list of the study's JSON).
+    """
+    by_label: dict[str, dict[int, dict]] = {}
+    for run in runs:
+        by_label.setdefault(_label(run["model"], run["gamma"]), {})[run["seed"]] = run
+    models = {
+        label: {metric: _interval([r[metric] for r in seeds.values()])
+                for metric in METRICS if all(r.get(metric) is not None for r in seeds.values())}
+        for label, seeds in by_label.items()
+    }
+    for label, seeds in by_label.items():
+        for kind in ("occluded", "textureless", "ordinary"):
+            values = [(r["regions"].get(kind) or {}).get("epe") for r in seeds.values()]
+            if all(v is not None for v in values):
+                models[label][f"epe_{kind}"] = _interval(values)
+    focused = sorted((label for label in by_label if label.startswith("focused")),
+                     key=lambda label: float(label.split("=")[1]))
+
+    def paired(label: str, reference: str, metric: str) -> dict:
+        seeds = sorted(set(by_label[label]) & set(by_label[reference]))
+        return _interval([by_label[label][s][metric] - by_label[reference][s][metric]
+                          for s in seeds])
+
+    protocols = {"paper": "pretrained", "fair": "baseline"}
+    differences = {
+        protocol: {label: {metric: paired(label, reference, metric)
+                           for metric in ("epe", "bad1", "bad3", "bad5")}
+                   for label in focused}
+        for protocol, reference in protocols.items()
+    }
+    verdicts: dict = {
+        "focused_improves_epe": {
+            protocol: {label: _verdict(differences[protocol][label]["epe"], better_below=True)
+                       for label in focused}
+            for protocol in protocols
+        },
+    }
+    best = _label("focused", 0.0)
+    if best in by_label and len(focused) > 1:
+        ratio_gaps = {label: paired(best, label, "ratio") for label in focused if label != best}
+        outcomes = {label: _verdict(gap, better_below=False) for label, gap in ratio_gaps.items()}
+        verdicts["gamma0_best_confidence"] = {
+            "verdict": "holds" if all(v == "holds" for v in outcomes.values())
+            else "does not hold" if any(v == "does not hold" for v in outcomes.values())
+            else "undecided",
+            "ratio_difference": ratio_gaps,
+            "per_gamma": outcomes,
+        }
+    cases = []
+    for label in focused:
+        for seed, run in sorted(by_label[label].items()):
+            reference = by_label["baseline"][seed]["epe"]
+            cases.append({"model": label, "seed": seed,
+                          "beats_both": run["ensemble_epe"] < min(run["epe"], reference)})
+    wins = sum(case["beats_both"] for case in cases)
+    verdicts["ensemble_beats_both_members"] = {
+        "verdict": "holds" if wins == len(cases) else "does not hold",
+        "cases": cases, "wins": wins, "of": len(cases),
+    }
+    verdicts["confidence_ranks_errors"] = {
+        label: {
+            "auc_below_random": all(r["auc_avr"] < r["auc_random"] for r in seeds.values()),
+            "ratio_at_least_lrc": all(r["ratio"] >= r["lrc_ratio"] for r in seeds.values()),
+            "top5_below_full_density": all(r["top5_error_rate"] < r["error_rate"]
+                                           for r in seeds.values()),
+        }
+        for label, seeds in by_label.items() if label in focused
+    }
+    return {
+        "interval": "two-sided 95 % Student t over seeds; differences paired by seed",
+        "models": models,
+        "differences": differences,
+        "verdicts": verdicts,
+    }

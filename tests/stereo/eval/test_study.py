@@ -1,0 +1,107 @@
+"""The reproduction study: the whole pipeline at a toy budget, and its statistics by hand."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+from focused_stereo.cli import main
+from focused_stereo.errors import ConfigError
+from focused_stereo.study import run_study, summarize, t_quantile_975
+
+RUN_KEYS = {"model", "gamma", "seed", "epe", "bad1", "bad3", "bad5", "auc_avr", "auc_random",
+            "ratio", "lrc_ratio", "saturated", "top5_error_rate", "error_rate", "ensemble_epe",
+            "regions", "hard_over_ordinary_confidence", "train_seconds"}
+
+
+@pytest.fixture(scope="module")
+def toy_study(tmp_path_factory):
+    out = tmp_path_factory.mktemp("study")
+    study = run_study(out, budget="quick", seeds=2, gammas=(0.0, 1.0), jobs=1, iterations=2,
+                      pretrain_iterations=2, test_images=2)
+    return out, study
+
+
+def test_study_file_has_the_schema_and_its_summary_comes_from_the_runs(toy_study):
+    out, study = toy_study
+    written = json.loads((out / "study.json").read_text())
+    assert written["budget"]["name"] == "quick"
+    assert written["budget"]["iterations"] == 2 and written["budget"]["pretrain_iterations"] == 2
+    assert written["seeds"] == [0, 1]
+    models = [(run["model"], run["gamma"], run["seed"]) for run in written["runs"]]
+    assert sorted(models, key=str) == sorted(
+        [(m, g, s) for s in (0, 1)
+         for m, g in (("pretrained", None), ("baseline", None), ("focused", 0.0),
+                      ("focused", 1.0))], key=str)
+    for run in written["runs"]:
+        assert set(run) == RUN_KEYS
+        assert set(run["regions"]) == {"occluded", "textureless", "ordinary"}
+        if run["model"] == "focused":
+            assert run["ratio"] is not None and run["ensemble_epe"] is not None
+            assert 0.0 <= run["saturated"] <= 1.0
+        else:
+            assert run["ratio"] is None and run["auc_avr"] is None
+        assert run["lrc_ratio"] is not None  # LRC is defined for every model
+    assert written["summary"] == json.loads(json.dumps(summarize(written["runs"])))
+
+
+def test_interrupted_study_continues_without_training_again(toy_study):
+    out, _ = toy_study
+    checkpoint = out / "seed1" / "focused-gamma1" / "checkpoints" / "last.pt"
+    before = checkpoint.stat().st_mtime_ns
+    (out / "seed1" / "eval" / "metrics.json").unlink()  # as if stopped before this evaluation
+    again = run_study(out, budget="quick", seeds=2, gammas=(0.0, 1.0), jobs=1, iterations=2,
+                      pretrain_iterations=2, test_images=2)
+    assert checkpoint.stat().st_mtime_ns == before
+    assert (out / "seed1" / "eval" / "metrics.json").exists()
+    assert len(again["runs"]) == 8
+
+
+def _runs(epe_focused, epe_baseline, epe_pretrained, ratios):
+    runs = []
+    for seed, (f, b, p) in enumerate(zip(epe_focused, epe_baseline, epe_pretrained, strict=True)):
+        common = {"seed": seed, "bad1": 0.5, "bad3": 0.2, "bad5": 0.1, "regions": {}}
+        runs.append({**common, "model": "pretrained", "gamma": None, "epe": p})
+        runs.append({**common, "model": "baseline", "gamma": None, "epe": b})
+        for gamma, ratio in ratios.items():
+            runs.append({**common, "model": "focused", "gamma": gamma, "epe": f,
+                         "ratio": ratio[seed], "lrc_ratio": 0.5, "auc_avr": 0.3,
+                         "auc_random": 0.5, "top5_error_rate": 0.1, "error_rate": 0.5,
+                         "ensemble_epe": min(f, b) - 0.01})
+    return runs
+
+
+def test_summary_intervals_and_verdicts_by_hand():
+    runs = _runs([2.0, 2.2, 2.1], [2.1, 2.31, 2.19], [2.0, 2.2, 2.1],
+                 {0.0: [0.7, 0.72, 0.71], 1.0: [0.6, 0.61, 0.62]})
+    summary = summarize(runs)
+    fair = summary["differences"]["fair"]["focused γ=0"]["epe"]
+    diffs = [-0.1, -0.11, -0.09]
+    mean = sum(diffs) / 3
+    std = math.sqrt(sum((d - mean) ** 2 for d in diffs) / 2)
+    assert fair["mean"] == pytest.approx(mean)
+    assert fair["ci95"][1] == pytest.approx(mean + 4.303 * std / math.sqrt(3))
+    verdicts = summary["verdicts"]
+    assert verdicts["focused_improves_epe"]["fair"]["focused γ=0"] == "holds"
+    assert verdicts["focused_improves_epe"]["paper"]["focused γ=0"] == "undecided"  # all 0
+    assert verdicts["gamma0_best_confidence"]["verdict"] == "holds"
+    assert verdicts["ensemble_beats_both_members"]["verdict"] == "holds"
+    worse = summarize(_runs([2.5, 2.6, 2.55], [2.1, 2.25, 2.3], [2.0, 2.2, 2.1],
+                            {0.0: [0.5, 0.52, 0.51], 1.0: [0.6, 0.61, 0.62]}))
+    assert worse["verdicts"]["focused_improves_epe"]["paper"]["focused γ=0"] == "does not hold"
+    assert worse["verdicts"]["gamma0_best_confidence"]["verdict"] == "does not hold"
+
+
+def test_t_quantile():
+    assert t_quantile_975(2) == 4.303
+    assert t_quantile_975(30) == pytest.approx(2.042, abs=0.002)
+    assert t_quantile_975(1000) == pytest.approx(1.962, abs=0.002)
+
+
+def test_study_needs_two_seeds_and_a_known_budget(tmp_path):
+    with pytest.raises(ConfigError, match="at least 2 seeds"):
+        run_study(tmp_path, seeds=1)
+    with pytest.raises(ConfigError, match="unknown budget"):
+        run_study(tmp_path, budget="huge")
+    assert main(["study", "--seeds", "1", "--out", str(tmp_path)]) == 2
