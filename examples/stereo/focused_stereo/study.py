@@ -32,6 +32,7 @@ from pathlib import Path
 
 import torch
 
+from focused_loss.functional import DEFAULT_LOGIT_PENALTY
 from focused_stereo.config import load_config
 from focused_stereo.errors import ConfigError
 from focused_stereo.evaluate import build_test_set, evaluate
@@ -95,15 +96,28 @@ class _Runner:
             self._pool.shutdown(cancel_futures=True)
 
 
-def _label(model: str, gamma: float | None) -> str:
-    return model if gamma is None else f"focused γ={gamma:g}"
+def _label(model: str, gamma: float | None, logit_penalty: float | None = None) -> str:
+    if gamma is None:
+        return model
+    paper = "" if logit_penalty is None or logit_penalty != 0.0 else ", λ=0"
+    return f"focused γ={gamma:g}{paper}"
+
+
+def _paper_loss_runs(gammas: Sequence[float]) -> list[GridRun]:
+    """The paper's loss exactly (no logit penalty), beside the library's default."""
+    return [GridRun(_label("focused", g, 0.0), f"focused-gamma{g:g}-paper",
+                    ("loss.name=focused-l1", "loss.prior=power", f"loss.gamma={g!r}",
+                     "loss.logit_penalty=0.0"))
+            for g in gammas]
 
 
 def _evaluate_seed(seed: int, checkpoints: dict[str, str], test_overrides: tuple[str, ...],
                    out_dir: Path) -> dict:
     cached = out_dir / "metrics.json"
     if cached.exists():
-        return json.loads(cached.read_text())
+        metrics = json.loads(cached.read_text())
+        if all(name in metrics["models"] for name in checkpoints):
+            return metrics
     cfg = load_config(PRESET, overrides=list(test_overrides))
     models = {name: Path(path) for name, path in checkpoints.items()}
     return evaluate(models, build_test_set("flying-shapes", None, cfg),
@@ -113,18 +127,21 @@ def _evaluate_seed(seed: int, checkpoints: dict[str, str], test_overrides: tuple
 
 
 def _runs_of_seed(seed: int, metrics: dict, gammas: Sequence[float],
-                  seconds: dict[str, float]) -> list[dict]:
+                  paper_loss_gammas: Sequence[float], seconds: dict[str, float]) -> list[dict]:
     models = metrics["models"]
     runs = []
-    members = [("pretrained", None), ("baseline", None), *[("focused", g) for g in gammas]]
-    for model, gamma in members:
-        name = _label(model, gamma)
+    members = [("pretrained", None, None), ("baseline", None, None),
+               *[("focused", g, DEFAULT_LOGIT_PENALTY) for g in gammas],
+               *[("focused", g, 0.0) for g in paper_loss_gammas]]
+    for model, gamma, logit_penalty in members:
+        name = _label(model, gamma, logit_penalty)
         entry = models[name]
         ensemble = models.get(f"{name} + ensemble")
         regions = entry.get("regions") or {}
         runs.append({
             "model": model,
             "gamma": gamma,
+            "logit_penalty": logit_penalty,
             "seed": seed,
             **{key: entry[key] for key in ("epe", "bad1", "bad3", "bad5")},
             **{key: entry.get(key) for key in ("auc_avr", "auc_random", "ratio", "saturated",
@@ -145,6 +162,7 @@ def run_study(
     budget: str = "default",
     seeds: int = 3,
     gammas: Sequence[float] = STUDY_GAMMAS,
+    paper_loss_gammas: Sequence[float] = (1.0,),
     jobs: int = 2,
     iterations: int | None = None,
     pretrain_iterations: int | None = None,
@@ -157,7 +175,9 @@ def run_study(
         out_dir: run folders ``seed<S>/pretrain``, ``seed<S>/<model>`` and ``seed<S>/eval``.
         budget: a name of :data:`~focused_stereo.reproduce.CPU_BUDGETS`.
         seeds: seeds ``0 .. seeds - 1`` (``train.seed`` of every run of that seed).
-        gammas: the focused models' gammas.
+        gammas: the focused models' gammas (the library's default loss).
+        paper_loss_gammas: gammas at which the paper's loss exactly (``logit_penalty=0``) is
+            trained too, to measure what the logit penalty changes.
         jobs: runs side by side, one process of one thread each (1: in this process).
         iterations, pretrain_iterations, test_images: replace the budget's (smoke tests).
         output: the JSON file; default ``out_dir/study.json``.
@@ -176,7 +196,7 @@ def run_study(
     pretrain_steps = pretrain_iterations or spec.pretrain_iterations
     finetune_steps = iterations or spec.iterations
     phase = dict(test_images=test_images, device="cpu")
-    grid: list[GridRun] = ablation_grid(gammas)
+    grid: list[GridRun] = ablation_grid(gammas) + _paper_loss_runs(paper_loss_gammas)
     test_overrides = (*spec.overrides(iterations=finetune_steps, **phase), "train.seed=0")
     start = time.perf_counter()
     runner = _Runner(jobs)
@@ -211,7 +231,8 @@ def run_study(
             evaluations[seed] = runner.submit(_evaluate_seed, seed, checkpoints, test_overrides,
                                               out_dir / f"seed{seed}" / "eval")
         runs = [run for seed in range(seeds)
-                for run in _runs_of_seed(seed, evaluations[seed].result(), gammas, seconds[seed])]
+                for run in _runs_of_seed(seed, evaluations[seed].result(), gammas,
+                                         paper_loss_gammas, seconds[seed])]
     finally:
         runner.close()
     study = {
@@ -221,6 +242,7 @@ def run_study(
                    "jobs": jobs, "wall_seconds": round(time.perf_counter() - start, 1)},
         "seeds": list(range(seeds)),
         "gammas": list(gammas),
+        "paper_loss_gammas": list(paper_loss_gammas),
         "runs": runs,
         "summary": summarize(runs),
         "paper_table1": PAPER_TABLE1,
@@ -270,7 +292,8 @@ def summarize(runs: Sequence[dict]) -> dict:
     """
     by_label: dict[str, dict[int, dict]] = {}
     for run in runs:
-        by_label.setdefault(_label(run["model"], run["gamma"]), {})[run["seed"]] = run
+        label = _label(run["model"], run["gamma"], run.get("logit_penalty"))
+        by_label.setdefault(label, {})[run["seed"]] = run
     models = {
         label: {metric: _interval([r[metric] for r in seeds.values()])
                 for metric in METRICS if all(r.get(metric) is not None for r in seeds.values())}
@@ -281,8 +304,11 @@ def summarize(runs: Sequence[dict]) -> dict:
             values = [(r["regions"].get(kind) or {}).get("epe") for r in seeds.values()]
             if all(v is not None for v in values):
                 models[label][f"epe_{kind}"] = _interval(values)
-    focused = sorted((label for label in by_label if label.startswith("focused")),
+    # The claims are tested on the library's loss; the paper's exact loss is compared with it.
+    focused = sorted((label for label in by_label
+                      if label.startswith("focused") and not label.endswith("λ=0")),
                      key=lambda label: float(label.split("=")[1]))
+    paper_loss = [label for label in by_label if label.endswith("λ=0")]
 
     def paired(label: str, reference: str, metric: str) -> dict:
         seeds = sorted(set(by_label[label]) & set(by_label[reference]))
@@ -332,11 +358,17 @@ def summarize(runs: Sequence[dict]) -> dict:
             "top5_below_full_density": all(r["top5_error_rate"] < r["error_rate"]
                                            for r in seeds.values()),
         }
-        for label, seeds in by_label.items() if label in focused
+        for label, seeds in by_label.items() if label in focused or label in paper_loss
+    }
+    penalty_effect = {
+        label: {metric: paired(label.removesuffix(", λ=0"), label, metric)
+                for metric in ("epe", "auc_avr", "ratio", "saturated", "top5_error_rate")}
+        for label in paper_loss if label.removesuffix(", λ=0") in by_label
     }
     return {
         "interval": "two-sided 95 % Student t over seeds; differences paired by seed",
         "models": models,
         "differences": differences,
+        "logit_penalty_effect": penalty_effect,
         "verdicts": verdicts,
     }

@@ -10,9 +10,9 @@ from focused_stereo.cli import main
 from focused_stereo.errors import ConfigError
 from focused_stereo.study import run_study, summarize, t_quantile_975
 
-RUN_KEYS = {"model", "gamma", "seed", "epe", "bad1", "bad3", "bad5", "auc_avr", "auc_random",
-            "ratio", "lrc_ratio", "saturated", "top5_error_rate", "error_rate", "ensemble_epe",
-            "regions", "hard_over_ordinary_confidence", "train_seconds"}
+RUN_KEYS = {"model", "gamma", "logit_penalty", "seed", "epe", "bad1", "bad3", "bad5", "auc_avr",
+            "auc_random", "ratio", "lrc_ratio", "saturated", "top5_error_rate", "error_rate",
+            "ensemble_epe", "regions", "hard_over_ordinary_confidence", "train_seconds"}
 
 
 @pytest.fixture(scope="module")
@@ -29,11 +29,13 @@ def test_study_file_has_the_schema_and_its_summary_comes_from_the_runs(toy_study
     assert written["budget"]["name"] == "quick"
     assert written["budget"]["iterations"] == 2 and written["budget"]["pretrain_iterations"] == 2
     assert written["seeds"] == [0, 1]
-    models = [(run["model"], run["gamma"], run["seed"]) for run in written["runs"]]
+    models = [(run["model"], run["gamma"], run["logit_penalty"], run["seed"])
+              for run in written["runs"]]
     assert sorted(models, key=str) == sorted(
-        [(m, g, s) for s in (0, 1)
-         for m, g in (("pretrained", None), ("baseline", None), ("focused", 0.0),
-                      ("focused", 1.0))], key=str)
+        [(m, g, lam, s) for s in (0, 1)
+         for m, g, lam in (("pretrained", None, None), ("baseline", None, None),
+                           ("focused", 0.0, 0.01), ("focused", 1.0, 0.01),
+                           ("focused", 1.0, 0.0))], key=str)  # the last: the paper's loss
     for run in written["runs"]:
         assert set(run) == RUN_KEYS
         assert set(run["regions"]) == {"occluded", "textureless", "ordinary"}
@@ -44,6 +46,8 @@ def test_study_file_has_the_schema_and_its_summary_comes_from_the_runs(toy_study
             assert run["ratio"] is None and run["auc_avr"] is None
         assert run["lrc_ratio"] is not None  # LRC is defined for every model
     assert written["summary"] == json.loads(json.dumps(summarize(written["runs"])))
+    effect = written["summary"]["logit_penalty_effect"]["focused γ=1, λ=0"]
+    assert set(effect) == {"epe", "auc_avr", "ratio", "saturated", "top5_error_rate"}
 
 
 def test_interrupted_study_continues_without_training_again(toy_study):
@@ -55,7 +59,7 @@ def test_interrupted_study_continues_without_training_again(toy_study):
                       pretrain_iterations=2, test_images=2)
     assert checkpoint.stat().st_mtime_ns == before
     assert (out / "seed1" / "eval" / "metrics.json").exists()
-    assert len(again["runs"]) == 8
+    assert len(again["runs"]) == 10
 
 
 def _runs(epe_focused, epe_baseline, epe_pretrained, ratios):
@@ -65,7 +69,8 @@ def _runs(epe_focused, epe_baseline, epe_pretrained, ratios):
         runs.append({**common, "model": "pretrained", "gamma": None, "epe": p})
         runs.append({**common, "model": "baseline", "gamma": None, "epe": b})
         for gamma, ratio in ratios.items():
-            runs.append({**common, "model": "focused", "gamma": gamma, "epe": f,
+            runs.append({**common, "model": "focused", "gamma": gamma, "logit_penalty": 0.01,
+                         "epe": f,
                          "ratio": ratio[seed], "lrc_ratio": 0.5, "auc_avr": 0.3,
                          "auc_random": 0.5, "top5_error_rate": 0.1, "error_rate": 0.5,
                          "ensemble_epe": min(f, b) - 0.01})
