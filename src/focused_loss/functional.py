@@ -30,13 +30,15 @@ Implementation notes, shared by every loss here:
   from logits) has a hand-fused closed form. Under ``torch.no_grad()`` no gradient work is done.
 * Computation runs in at least float32, also under :func:`torch.autocast`; gradients flow back in
   the inputs' dtypes.
-* Nothing here synchronises with the device unless ``validate_args=True``.
+* Nothing here synchronises with the device. The value checks of ``validate_args=True`` (the
+  default, as in :mod:`torch.distributions`) raise a ``ValueError`` on the CPU and run as an
+  asynchronous device-side assert elsewhere; they are skipped inside :func:`torch.compile`.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Literal, NamedTuple
+from typing import Literal, NamedTuple, cast
 
 import torch
 from torch import Tensor
@@ -108,6 +110,9 @@ def reduce_loss(
     """
     if reduction not in _REDUCTIONS:
         raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
+    if weight is not None:
+        # A weight that broadcasts the loss *up* would count each element several times.
+        _check_broadcast("reduce_loss", "weight", weight, loss, target="loss")
     if weight is not None and not weighted:
         loss = loss * weight
     if reduction == "none":
@@ -134,7 +139,7 @@ def focused_l1_loss(
     reduction: Reduction = "mean",
     full: bool = False,
     logit_penalty: float = DEFAULT_LOGIT_PENALTY,
-    validate_args: bool = False,
+    validate_args: bool = True,
 ) -> Tensor:
     r"""Focused L1 (Laplacian) loss, eq. (12) of Xiao, Sun & Yang.
 
@@ -175,8 +180,10 @@ def focused_l1_loss(
         logit_penalty: weight :math:`\lambda \ge 0` of the ridge on the logit; default
             ``0.01``. ``0`` gives the paper's loss. With ``confidence`` instead of ``logits`` the
             logit is computed from the clamped confidence.
-        validate_args: also check values (confidence in :math:`[0, 1]`, finite logits,
-            non-negative weights), which synchronises with the device.
+        validate_args: check the values that would otherwise give a wrong number silently
+            (confidence in :math:`[0, 1]`, no negative or NaN weights); default ``True``, as in
+            :mod:`torch.distributions`. It never waits for the device (a device-side assert off
+            the CPU); ``False`` skips the checks.
 
     Shape:
         - pred, target: :math:`(*)`, the same shape.
@@ -185,7 +192,8 @@ def focused_l1_loss(
 
     Raises:
         ValueError: for shape mismatches, for giving both or neither of ``confidence`` and
-            ``logits``, for an unknown reduction, and (with ``validate_args``) for bad values.
+            ``logits``, for an unknown reduction, and (with ``validate_args``, on the CPU) for
+            bad values.
 
     Example:
         >>> import torch
@@ -213,7 +221,7 @@ def focused_l2_loss(
     reduction: Reduction = "mean",
     full: bool = False,
     logit_penalty: float = DEFAULT_LOGIT_PENALTY,
-    validate_args: bool = False,
+    validate_args: bool = True,
 ) -> Tensor:
     r"""Focused L2 (Gaussian) loss; :math:`b(c)` is the standard deviation.
 
@@ -259,7 +267,7 @@ def masked_l1_loss(
     logits: Tensor | None = None,
     mask: Tensor | None = None,
     reduction: Reduction = "mean",
-    validate_args: bool = False,
+    validate_args: bool = True,
 ) -> Tensor:
     r"""Plain L1 loss :math:`|y_i - f_i|` over valid elements, with the focused losses' signature.
 
@@ -311,8 +319,8 @@ def _focused(
         raise ValueError(f"{name}: reduction must be one of {_REDUCTIONS}, got {reduction!r}")
     source = _check_inputs(name, kind, pred, target, confidence, logits, mask)
     logit_penalty = real_parameter(name, "logit_penalty", logit_penalty, at_least=0.0)
-    if validate_args:
-        _validate_values(name, confidence, logits, mask)
+    if validate_args and not torch.compiler.is_compiling():
+        _validate_values(name, confidence, mask)
     variance_map = LinearVariance() if variance is None else resolve_variance(variance)
     prior_obj = PowerPrior() if prior is None else resolve_prior(prior)
 
@@ -368,7 +376,7 @@ def _closed_form(variance: VarianceMap, prior: Prior) -> tuple[float, float, flo
     ``loss_terms`` interface. Exact types, since a subclass may change the math.
     """
     if type(variance) is LinearVariance and type(prior) in (PowerPrior, UniformPrior):
-        return variance.k, variance.a, prior.gamma
+        return variance.k, variance.a, cast(PowerPrior, prior).gamma
     return None
 
 
@@ -615,20 +623,18 @@ def _add_(tensor: Tensor, value: Tensor | float) -> None:
         tensor.add_(value)
 
 
-def _shape_error(name: str, arg: str, shape: torch.Size, pred_shape: torch.Size) -> ValueError:
-    return ValueError(
-        f"{name}: {arg} of shape {tuple(shape)} is not broadcastable to pred of shape "
-        f"{tuple(pred_shape)}"
-    )
-
-
-def _check_broadcast(name: str, arg: str, tensor: Tensor, pred: Tensor) -> None:
+def _check_broadcast(
+    name: str, arg: str, tensor: Tensor, pred: Tensor, *, target: str = "pred"
+) -> None:
     try:
         shape = torch.broadcast_shapes(tensor.shape, pred.shape)
     except RuntimeError:
-        raise _shape_error(name, arg, tensor.shape, pred.shape) from None
+        shape = None
     if shape != pred.shape:
-        raise _shape_error(name, arg, tensor.shape, pred.shape)
+        raise ValueError(
+            f"{name}: {arg} of shape {tuple(tensor.shape)} is not broadcastable to {target} of "
+            f"shape {tuple(pred.shape)}"
+        )
 
 
 def _check_inputs(
@@ -669,17 +675,25 @@ def _check_inputs(
     return source
 
 
-def _validate_values(
-    name: str, confidence: Tensor | None, logits: Tensor | None, mask: Tensor | None
-) -> None:
-    """Value checks; each synchronises with the device, hence opt-in."""
-    if confidence is not None and not bool(((confidence >= 0) & (confidence <= 1)).all()):
-        lo, hi = confidence.min().item(), confidence.max().item()
-        raise ValueError(
-            f"{name}: confidence of shape {tuple(confidence.shape)} must lie in [0, 1], "
-            f"found values in [{lo}, {hi}]"
-        )
-    if logits is not None and not bool(torch.isfinite(logits).all()):
-        raise ValueError(f"{name}: logits of shape {tuple(logits.shape)} contain NaN or inf")
-    if mask is not None and mask.is_floating_point() and not bool((mask >= 0).all()):
-        raise ValueError(f"{name}: mask of shape {tuple(mask.shape)} has negative weights")
+def _validate_values(name: str, confidence: Tensor | None, mask: Tensor | None) -> None:
+    """The checks that catch values which would give a wrong number silently: confidence outside
+    [0, 1] (or NaN) and negative or NaN weights. Logits need none: any value is a confidence, and
+    a NaN shows in the loss. On the CPU they raise with the values found; on other devices they
+    are device-side asserts, so that no check waits for the device."""
+    checks = []
+    if confidence is not None:
+        checks.append((((confidence >= 0) & (confidence <= 1)).all(), "confidence",
+                       "must lie in [0, 1]", confidence))
+    if mask is not None and mask.is_floating_point():
+        checks.append((~torch.isnan(mask).any(), "mask", "has NaN weights", mask))
+        checks.append((((mask >= 0) | torch.isnan(mask)).all(), "mask", "has negative weights",
+                       mask))
+    for ok, arg, problem, tensor in checks:
+        message = f"{name}: {arg} of shape {tuple(tensor.shape)} {problem}"
+        if tensor.device.type != "cpu":
+            torch._assert_async(ok, message)
+        elif not bool(ok):
+            finite = tensor[torch.isfinite(tensor)]
+            found = (f", found values in [{finite.min().item()}, {finite.max().item()}]"
+                     if finite.numel() and arg == "confidence" else "")
+            raise ValueError(message + found)

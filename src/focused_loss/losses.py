@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from torch import Tensor, nn
 
 from . import functional as F
@@ -24,6 +26,8 @@ def _check_reduction(reduction: str) -> None:
 class _FocusedBase(nn.Module):
     """Shared constructor and call of the focused losses; subclasses set ``_functional``."""
 
+    _functional: Callable[..., Tensor]
+
     def __init__(
         self,
         *,
@@ -32,7 +36,7 @@ class _FocusedBase(nn.Module):
         reduction: Reduction = "mean",
         full: bool = False,
         logit_penalty: float = F.DEFAULT_LOGIT_PENALTY,
-        validate_args: bool = False,
+        validate_args: bool = True,
     ) -> None:
         super().__init__()
         _check_reduction(reduction)
@@ -94,7 +98,8 @@ class FocusedL1(_FocusedBase):
             log-likelihood, plus the logit penalty when it is not 0).
         logit_penalty: weight :math:`\lambda \ge 0` of the ridge on the logit; ``0`` gives the
             paper's loss exactly.
-        validate_args: check argument values in every call (synchronises with the device).
+        validate_args: check the confidence and mask values in every call (default; see
+            :func:`focused_loss.functional.focused_l1_loss`, no device synchronisation).
 
     Call:
         ``loss_fn(pred, target, confidence=None, *, logits=None, mask=None)``, with exactly one of
@@ -156,7 +161,8 @@ class MaskedL1(nn.Module):
 
     Args:
         reduction: ``"mean"`` over valid elements, ``"sum"``, or ``"none"`` (0 at invalid ones).
-        validate_args: check the mask's values in every call (synchronises with the device).
+        validate_args: check the mask's values in every call (default; no device
+            synchronisation).
 
     Shape:
         - pred, target: :math:`(*)`; mask: broadcastable to :math:`(*)`.
@@ -170,7 +176,7 @@ class MaskedL1(nn.Module):
         tensor(2.)
     """
 
-    def __init__(self, *, reduction: Reduction = "mean", validate_args: bool = False) -> None:
+    def __init__(self, *, reduction: Reduction = "mean", validate_args: bool = True) -> None:
         super().__init__()
         _check_reduction(reduction)
         self.reduction = reduction

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from ._checks import real_parameter
 
 __all__ = ["MultiScaleLoss", "downsample_target"]
 
@@ -168,13 +170,21 @@ class MultiScaleLoss(nn.Module):
 
     @staticmethod
     def _check_weights(weights: Sequence[float], expected: int | None) -> tuple[float, ...]:
-        values = tuple(float(w) for w in weights)
+        if isinstance(weights, Tensor):
+            weights = weights.tolist()
+        if isinstance(weights, (str, bytes)) or not isinstance(weights, Iterable):
+            # A string is a sequence too: "12" would silently become (1.0, 2.0).
+            raise TypeError(
+                f"MultiScaleLoss: weights must be one number per scale, got {weights!r}"
+            )
+        values = tuple(real_parameter("MultiScaleLoss", f"weights[{i}]", w, at_least=0.0)
+                       for i, w in enumerate(weights))
         if not values:
-            raise ValueError("weights must name at least one scale")
+            raise ValueError("MultiScaleLoss: weights must name at least one scale")
         if expected is not None and len(values) != expected:
-            raise ValueError(f"weights must have {expected} entries, got {len(values)}")
-        if any(not w >= 0 for w in values):
-            raise ValueError(f"weights must be non-negative, got {values}")
+            raise ValueError(
+                f"MultiScaleLoss: weights must have {expected} entries, got {len(values)}"
+            )
         return values
 
     def forward(
@@ -212,6 +222,7 @@ class MultiScaleLoss(nn.Module):
             )
             term = weight * value
             total = term if total is None else total + term
+        assert total is not None  # weights name at least one scale (for mypy)
         return total
 
     def extra_repr(self) -> str:

@@ -395,18 +395,29 @@ def test_bad_inputs_raise_with_names_and_shapes():
         FF.focused_l2_loss(pred, target, logits=logits, reduction="avg")
 
 
-def test_value_checks_only_with_validate_args():
+def test_values_that_would_be_silently_wrong_are_refused_by_default():
     pred, target, logits, mask = _inputs(shape=(2, 1, 4, 4))
-    conf = torch.sigmoid(logits.detach()) + 1.0
-    FocusedL1()(pred, target, conf)  # unchecked by default: no device sync
-    with pytest.raises(ValueError, match=r"confidence of shape \(2, 1, 4, 4\) must lie in"):
-        FocusedL1(validate_args=True)(pred, target, conf)
+    conf = torch.sigmoid(logits.detach())
+    for bad in (conf + 1.0, conf - 1.0, torch.full_like(conf, float("nan"))):
+        with pytest.raises(ValueError, match=r"confidence of shape \(2, 1, 4, 4\) must lie in"):
+            FocusedL1()(pred, target, bad)
+        with pytest.raises(ValueError, match="confidence .* must lie in"):
+            FF.focused_l2_loss(pred, target, bad)
+        FocusedL1(validate_args=False)(pred, target, bad)  # opted out: no check
+    with pytest.raises(ValueError, match="mask of shape .* has negative weights"):
+        FocusedL1()(pred, target, logits=logits, mask=-torch.ones(2, 1, 4, 4))
+    nan_mask = torch.ones(2, 1, 4, 4)
+    nan_mask[0, 0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="mask of shape .* has NaN weights"):
+        MaskedL1()(pred, target, mask=nan_mask)
     bad_logits = logits.detach().clone()
-    bad_logits[0, 0, 0, 0] = float("nan")
-    with pytest.raises(ValueError, match="logits of shape .* NaN"):
-        FocusedL2(validate_args=True)(pred, target, logits=bad_logits)
-    with pytest.raises(ValueError, match="negative weights"):
-        FocusedL1(validate_args=True)(pred, target, logits=logits, mask=-torch.ones(2, 1, 4, 4))
+    bad_logits[0, 0, 0, 0] = float("nan")  # not silent: it shows in the loss
+    assert torch.isnan(FocusedL1()(pred, target, logits=bad_logits))
+
+
+def test_reduce_loss_refuses_a_weight_that_broadcasts_the_loss_up():
+    with pytest.raises(ValueError, match=r"weight of shape \(2, 3\) is not broadcastable to loss"):
+        FF.reduce_loss(torch.ones(3), torch.ones(2, 3))
 
 
 def test_parameter_errors():

@@ -141,8 +141,13 @@ def test_weights_are_settable_and_checked():
     assert ms.weights == (0.0, 1.0)
     with pytest.raises(ValueError, match="2 entries"):
         ms.weights = [1.0]
-    with pytest.raises(ValueError, match="non-negative"):
+    with pytest.raises(ValueError, match=r"weights\[1\] >= 0"):
         ms.weights = [1.0, -1.0]
+    with pytest.raises(ValueError, match=r"weights\[0\] must be finite"):
+        ms.weights = [float("inf"), 1.0]
+    with pytest.raises(TypeError, match="one number per scale"):
+        MultiScaleLoss(MaskedL1(), "12")  # not (1.0, 2.0)
+    assert MultiScaleLoss(MaskedL1(), torch.tensor([1.0, 0.5])).weights == (1.0, 0.5)
     with pytest.raises(ValueError, match="preds has 1 scales"):
         ms(preds[:1], target, mask=mask)
     with pytest.raises(ValueError, match="logits has 1 scales"):
