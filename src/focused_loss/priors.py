@@ -224,7 +224,7 @@ def _neg_log_sigmoid(logits: Tensor, confidence: Tensor, complement: Tensor) -> 
     return torch.maximum(confidence, complement).log_().sub_(logits.neg().clamp_min_(0.0)).neg_()
 
 
-_REGISTRY: Registry[Prior] = Registry("prior", Prior)
+_REGISTRY: Registry[Prior] = Registry("prior", Prior)  # type: ignore[type-abstract]
 _REGISTRY.register("power", PowerPrior)
 _REGISTRY.register("uniform", UniformPrior)
 _REGISTRY.register("beta", BetaPrior)

@@ -190,7 +190,7 @@ def _float32(value: float) -> float:
     return torch.tensor(value, dtype=torch.float32).item()
 
 
-_REGISTRY: Registry[VarianceMap] = Registry("variance map", VarianceMap)
+_REGISTRY: Registry[VarianceMap] = Registry("variance map", VarianceMap)  # type: ignore[type-abstract]
 _REGISTRY.register("linear", LinearVariance)
 _REGISTRY.register("exponential", ExponentialVariance)
 

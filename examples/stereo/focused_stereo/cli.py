@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from importlib import metadata
 from pathlib import Path
 
 import torch
@@ -177,12 +178,26 @@ def _common(parser: argparse.ArgumentParser, *, device: bool = True,
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
 
 
+def _version() -> str:
+    """``focused-stereo X (focused-loss Y, torch Z)``, from the installed distributions."""
+
+    def installed(name: str) -> str:
+        try:
+            return metadata.version(name)
+        except metadata.PackageNotFoundError:  # run from a source tree without installing
+            return "unknown"
+
+    return (f"focused-stereo {installed('focused-stereo')} "
+            f"(focused-loss {installed('focused-loss')}, torch {torch.__version__})")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="focused-stereo",
         description="Stereo matching with confidence inference: DispFullNet trained with the "
                     "focused loss. Start with `focused-stereo demo --quick`.",
     )
+    parser.add_argument("--version", action="version", version=_version())
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = commands.add_parser("train", help="train a model from a preset or YAML config",

@@ -186,6 +186,7 @@ def split_at_densities(
             shift = sum(digits)
         else:
             key = key[keep]
+        assert digits is not None  # set with the exact keys on the first pass (for mypy)
         width, digits = digits[0], digits[1:]
         shift -= width
         radix = 1 << width
