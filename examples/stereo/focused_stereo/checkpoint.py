@@ -1,24 +1,40 @@
 """Training checkpoints: atomic writes, validated reads, and loading a trained model.
 
-A checkpoint is one ``torch.save`` file of plain containers and tensors (readable with
-``weights_only=True``, so loading never runs pickled code)::
+A checkpoint holds plain containers and tensors (readable with ``weights_only=True``, so loading
+never runs pickled code)::
 
-    {"format": "focused-stereo-checkpoint", "version": 1, "step": int,
+    {"format": "focused-stereo-checkpoint", "version": 2, "step": int,
      "config": {...},                     # the resolved TrainConfig as plain types
      "model": state_dict, "optimizer": state_dict, "scheduler": state_dict,
      "scaler": state_dict | None,         # fp16 GradScaler
      "rng": {"python", "numpy", "torch", "cuda"},   # global generator states
      "data": {"seed", "epoch", "batch"}}  # position in the data stream (a function of the step)
 
-Files are written to a temporary file in the same folder and renamed over the target, so a crash
-while saving leaves the previous checkpoint intact.
+``torch.load`` does not check the CRCs of the zip file ``torch.save`` writes, so damaged bytes
+would load as wrong weights. The file is therefore an envelope around the ``torch.save`` bytes of
+that dict (the *payload*) and their SHA-256, verified on every read::
+
+    {"format": "focused-stereo-checkpoint", "version": 2, "sha256": hex, "payload": uint8 tensor}
+
+(a tensor rather than ``bytes``, which ``weights_only`` loading refuses before torch 2.5).
+
+Version 1 files (the dict itself, without checksum) are still read, with a warning.
+
+Files are written to a temporary file ``.<name>.<random>.tmp`` in the same folder and renamed over
+the target, so a crash while saving leaves the previous checkpoint intact; a process killed
+while saving leaves the temporary, which :func:`remove_stale_temporaries` deletes.
 """
 
 from __future__ import annotations
 
+import hashlib
+import io
 import os
 import random
+import re
 import tempfile
+import time
+import warnings
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -40,27 +56,70 @@ __all__ = [
     "load_model",
     "load_state_into",
     "read_checkpoint",
+    "remove_stale_temporaries",
     "restore_rng",
 ]
 
 FORMAT = "focused-stereo-checkpoint"
-VERSION = 1
+VERSION = 2
+_UNCHECKED_VERSION = 1  # the payload dict itself, without checksum; still read
 _REQUIRED = ("step", "config", "model", "optimizer", "scheduler", "rng", "data")
+# The names tempfile.mkstemp gives atomic_save's temporaries: "." + target name + "." + 8 random
+# characters + ".tmp".
+_TEMPORARY = re.compile(r"\..+\.[a-z0-9_]{8}\.tmp")
 
 
 def atomic_save(obj: dict[str, Any], path: Path) -> None:
-    """``torch.save`` to a temporary file next to ``path``, fsync, then rename over ``path``."""
+    """Save ``obj`` as the payload of a checksummed envelope (see the module docstring).
+
+    It goes to a temporary file next to ``path``, is fsynced, then renamed over ``path``.
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    payload = buffer.getvalue()
+    envelope = {
+        "format": FORMAT,
+        "version": VERSION,
+        "sha256": hashlib.sha256(payload).hexdigest(),
+        "payload": torch.frombuffer(bytearray(payload), dtype=torch.uint8),
+    }
     handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(handle, "wb") as file:
-            torch.save(obj, file)
+            torch.save(envelope, file)
             file.flush()
             os.fsync(file.fileno())
         os.replace(temporary, path)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
         raise
+
+
+def remove_stale_temporaries(folder: str | os.PathLike, min_age_s: float = 60.0) -> list[Path]:
+    """Delete the temporaries of :func:`atomic_save` left in ``folder`` by killed processes.
+
+    Only files named as atomic_save names them and not modified for ``min_age_s`` seconds are
+    removed (a live writer touches its file as it writes). Call it before a run writes again.
+    Returns the removed paths; a missing folder has none.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    removed = []
+    now = time.time()
+    with os.scandir(folder) as entries:
+        for entry in entries:
+            if not (_TEMPORARY.fullmatch(entry.name) and entry.is_file(follow_symlinks=False)):
+                continue
+            try:
+                if now - entry.stat(follow_symlinks=False).st_mtime < min_age_s:
+                    continue
+                os.unlink(entry.path)
+            except FileNotFoundError:  # renamed into place or removed meanwhile
+                continue
+            removed.append(Path(entry.path))
+    return sorted(removed)
 
 
 def capture_rng() -> dict[str, Any]:
@@ -105,26 +164,53 @@ def restore_rng(state: dict[str, Any]) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
+def _load(source: Path | io.BytesIO, path: Path, map_location: Any) -> Any:
+    try:
+        return torch.load(source, map_location=map_location, weights_only=True)
+    except Exception as error:  # torch raises many types for damaged files; all mean "unreadable"
+        reason = str(error).splitlines()[0] if str(error) else type(error).__name__
+        raise CheckpointError(f"{path}: not a readable checkpoint ({reason[:200]})") from None
+
+
 def read_checkpoint(path: str | os.PathLike, map_location: Any = "cpu") -> dict[str, Any]:
-    """Read and check a checkpoint; its ``"config"`` entry becomes a :class:`TrainConfig`.
+    """Read and check a checkpoint's payload; its ``"config"`` becomes a :class:`TrainConfig`.
+
+    A version 1 file (no checksum) is read with a warning.
 
     Raises:
-        CheckpointError: the file is missing, unreadable, not a checkpoint of this format, or
-            holds an invalid configuration. The message is one line naming the file.
+        CheckpointError: the file is missing, unreadable, damaged (its SHA-256 does not match),
+            not a checkpoint of this format, or holds an invalid configuration. The message is
+            one line naming the file.
     """
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: checkpoint not found")
-    try:
-        state = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as error:  # torch raises many types for damaged files; all mean "unreadable"
-        reason = str(error).splitlines()[0] if str(error) else type(error).__name__
-        raise CheckpointError(f"{path}: not a readable checkpoint ({reason[:200]})") from None
+    # The envelope stays on the CPU (its payload is bytes); version 1 files load as they are.
+    state = _load(path, path, "cpu")
+    if isinstance(state, dict) and state.get("version") == _UNCHECKED_VERSION:
+        state = _load(path, path, map_location)
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a focused-stereo checkpoint")
-    if state.get("version") != VERSION:
+    if state.get("version") == _UNCHECKED_VERSION:
+        warnings.warn(
+            f"{path}: checkpoint format version 1 has no checksum; damage would go unnoticed",
+            stacklevel=2,
+        )
+    elif state.get("version") == VERSION:
+        payload, digest = state.get("payload"), state.get("sha256")
+        if not (isinstance(payload, torch.Tensor) and payload.dtype == torch.uint8
+                and payload.dim() == 1 and isinstance(digest, str)):
+            raise CheckpointError(f"{path}: checkpoint lacks its payload or SHA-256")
+        payload = payload.numpy().tobytes()
+        if hashlib.sha256(payload).hexdigest() != digest:
+            raise CheckpointError(f"{path}: checkpoint is damaged (SHA-256 does not match)")
+        state = _load(io.BytesIO(payload), path, map_location)
+        if not isinstance(state, dict):
+            raise CheckpointError(f"{path}: checkpoint payload is not a dict")
+    else:
         raise CheckpointError(
-            f"{path}: checkpoint format version {state.get('version')!r}, this code reads {VERSION}"
+            f"{path}: checkpoint format version {state.get('version')!r}, this code reads "
+            f"{_UNCHECKED_VERSION} and {VERSION}"
         )
     absent = [key for key in _REQUIRED if key not in state]
     if absent:

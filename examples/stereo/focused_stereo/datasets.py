@@ -4,7 +4,7 @@ Every dataset returns :class:`StereoSample` ``(left, right, disparity, valid, me
 
 * ``left``, ``right``: ``[3, H, W]`` float32 RGB in [0, 1];
 * ``disparity``: ``[1, H, W]`` float32, positive, in left-view pixels; 0 where ``valid`` is False;
-* ``valid``: ``[1, H, W]`` bool;
+* ``valid``: ``[1, H, W]`` bool; never True where the file's disparity is negative or non-finite;
 * ``meta``: dict collatable by ``torch.utils.data.default_collate`` (no None), always ``"name"``.
 
 A dataset with a ``transform`` applies it with a :class:`torch.Generator` derived from
@@ -80,6 +80,16 @@ def _seed_from(*key: int) -> int:
     return int(np.random.SeedSequence([int(k) for k in key]).generate_state(1, np.uint64)[0])
 
 
+def _by_key(paths: Sequence[Path], key: Callable[[Path], str]) -> dict[str, Path]:
+    by_key: dict[str, Path] = {}
+    for path in paths:
+        name = key(path)
+        other = by_key.setdefault(name, path)
+        if other != path:
+            raise ValueError(f"{other} and {path} have the same sample key {name!r}")
+    return by_key
+
+
 class StereoDataset(Dataset[StereoSample]):
     """Base class: transform, per-index generators, file discovery and loading.
 
@@ -114,10 +124,18 @@ class StereoDataset(Dataset[StereoSample]):
         raise NotImplementedError(f"{type(self).__name__} must implement index() or load()")
 
     def read_disparity(self, path: Path) -> tuple[torch.Tensor, torch.Tensor]:
-        """Ground truth as ``(disparity [1,H,W], valid [1,H,W])``; default: PFM, inf = invalid."""
-        disparity = read_pfm(path)[:1]
-        valid = torch.isfinite(disparity)
-        return torch.where(valid, disparity, torch.zeros_like(disparity)), valid
+        """Ground truth as ``(disparity [1,H,W], valid [1,H,W])``; default: a one-channel PFM.
+
+        :meth:`load` then also marks negative and non-finite (e.g. Middlebury's +inf "unknown")
+        disparities invalid and zeroes every invalid pixel, so readers need not.
+        """
+        disparity = read_pfm(path)
+        if disparity.shape[0] != 1:  # a colour PFM is an image, not a disparity map
+            raise ValueError(
+                f"{path}: a disparity PFM must have 1 channel ('Pf'), got {disparity.shape[0]} "
+                "('PF')"
+            )
+        return disparity, torch.ones_like(disparity, dtype=torch.bool)
 
     def extra_meta(self, index: int) -> dict[str, Any]:
         """Non-spatial metadata added to every sample (e.g. calibration numbers)."""
@@ -142,9 +160,11 @@ class StereoDataset(Dataset[StereoSample]):
     def match_pairs(
         lefts: Sequence[Path], rights: Sequence[Path], key: Callable[[Path], str]
     ) -> list[tuple[Path, Path]]:
-        """Pair left and right files by ``key``; ValueError naming the files without a partner."""
-        left_by_key = {key(p): p for p in lefts}
-        right_by_key = {key(p): p for p in rights}
+        """Pair left and right files by ``key``; ValueError naming the files without a partner.
+
+        Two files of one side with the same key raise ValueError too (one would be dropped).
+        """
+        left_by_key, right_by_key = _by_key(lefts, key), _by_key(rights, key)
         unmatched = sorted(
             [str(left_by_key[k]) for k in left_by_key.keys() - right_by_key.keys()]
             + [str(right_by_key[k]) for k in right_by_key.keys() - left_by_key.keys()]
@@ -179,6 +199,9 @@ class StereoDataset(Dataset[StereoSample]):
             valid = torch.zeros(1, *shape, dtype=torch.bool)
         else:
             disparity, valid = self.read_disparity(files.disparity)
+            # Here, not per dataset: no reader's negative or non-finite value may become a target.
+            valid = valid & torch.isfinite(disparity) & (disparity >= 0)
+            disparity = torch.where(valid, disparity, torch.zeros_like(disparity))
         meta: dict[str, Any] = {"name": files.name}
         for key, path in files.extras.items():
             meta[key] = torch.from_numpy(read_png_array(path).astype(np.int64))[None]
@@ -279,13 +302,15 @@ class Middlebury2014(StereoDataset):
             full, half, quarter resolution as published). For ``resolution="F"`` the scene
             folders of the full-size 2014 release may also sit directly under ``root``.
         scenes: optional scene names to keep (e.g. ``["Adirondack", "Motorcycle"]``); a name
-            that is not found raises FileNotFoundError.
+            that is not found raises FileNotFoundError, a repeated one ValueError.
         resolution: ``"F"``, ``"H"`` or ``"Q"``; selects the published folder, nothing is
             resampled (use :class:`~focused_stereo.transforms.Resize` for other sizes).
         transform, seed: see :class:`StereoDataset`.
 
     Ground truth is ``disp0.pfm`` (2014 release) or ``disp0GT.pfm`` (MiddEval3). ``meta`` adds
-    ``"ndisp"``, ``"baseline"`` and ``"doffs"``; :meth:`calibration` gives the whole record.
+    ``"ndisp"``, ``"baseline"`` and ``"doffs"``; :meth:`calibration` gives the whole record. A
+    sample whose images are not the ``width`` x ``height`` of its ``calib.txt`` raises ValueError
+    when it loads (its calibration would be that of another resolution).
     """
 
     layout = """\
@@ -304,6 +329,9 @@ trainingF/ trainingH/ trainingQ/      (or, for resolution "F", the scene folders
     ) -> None:
         self.resolution = _choice("resolution", resolution, ("F", "H", "Q"))
         self.scenes = None if scenes is None else list(scenes)
+        if self.scenes is not None and len(set(self.scenes)) < len(self.scenes):
+            repeated = sorted({s for s in self.scenes if self.scenes.count(s) > 1})
+            raise ValueError(f"scenes lists {', '.join(repeated)} more than once")
         super().__init__(root, transform=transform, seed=seed)
         self.calibrations = [
             read_middlebury_calibration(p.left.parent / "calib.txt") for p in self.pairs
@@ -340,6 +368,17 @@ trainingF/ trainingH/ trainingQ/      (or, for resolution "F", the scene folders
     def calibration(self, index: int) -> MiddleburyCalibration:
         """The parsed ``calib.txt`` of sample ``index``."""
         return self.calibrations[index]
+
+    def load(self, index: int) -> StereoSample:
+        sample = super().load(index)
+        calib, (height, width) = self.calibrations[index], sample.left.shape[-2:]
+        if (calib.width, calib.height) != (width, height):
+            left = self.pairs[index].left
+            raise ValueError(
+                f"{left.parent / 'calib.txt'}: width={calib.width} height={calib.height}, but "
+                f"{left} is {width}x{height}"
+            )
+        return sample
 
     def extra_meta(self, index: int) -> dict[str, Any]:
         calib = self.calibrations[index]

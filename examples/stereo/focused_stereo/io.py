@@ -7,9 +7,12 @@ file is malformed or truncated. Missing files raise :class:`FileNotFoundError` a
 * PFM (FlyingThings3D, Middlebury): ``Pf`` (1 channel) or ``PF`` (3 channels), then width and
   height, then a scale whose sign gives the byte order (negative = little-endian), then float32
   rows stored bottom-to-top. The header is parsed by whitespace-separated tokens, so writers that
-  put width and height on separate lines are read too. ``+inf`` (Middlebury's "unknown") is kept.
+  put width and height on separate lines are read too; the whitespace that ends the header (one
+  byte, or ``\r\n``, or more) is found from the exact data size, which the file must have.
+  ``+inf`` (Middlebury's "unknown") is kept.
 * KITTI disparity PNG: uint16, disparity = value / 256, value 0 = no ground truth.
-* Images: any 8- or 16-bit PNG/JPEG Pillow reads, returned as RGB in [0, 1].
+* Images: any 8- or 16-bit PNG/JPEG, or float TIFF with values in [0, 1], that Pillow reads,
+  returned as RGB in [0, 1].
 """
 
 from __future__ import annotations
@@ -36,10 +39,13 @@ __all__ = [
 
 PathLike = str | os.PathLike
 
-# magic, width, height, scale, then exactly one whitespace byte before the binary data.
-_PFM_HEADER = re.compile(rb"\A(\S+)\s+(\S+)\s+(\S+)\s+(\S+)\s")
+# magic, width, height, scale; the whitespace after the scale is checked against the data size.
+_PFM_HEADER = re.compile(rb"\A(\S+)\s+(\S+)\s+(\S+)\s+(\S+)")
 _PFM_CHANNELS = {b"Pf": 1, b"PF": 3}
 _KITTI_SCALE = 256.0
+# Single-channel modes read directly, as convert("RGB") would cast them to uint8 (0.5 -> 0);
+# each maps to the value that becomes 1.
+_GREY_SCALES = {"F": 1.0, "I;16": 65535.0, "I;16B": 65535.0, "I;16L": 65535.0, "I": 65535.0}
 
 
 def read_pfm(path: PathLike) -> torch.Tensor:
@@ -56,12 +62,11 @@ def read_pfm(path: PathLike) -> torch.Tensor:
     magic, width_tok, height_tok, scale_tok = header.groups()
     if magic not in _PFM_CHANNELS:
         raise ValueError(f"{path}: not a PFM file: magic {magic!r}, expected b'Pf' or b'PF'")
-    try:
-        width, height = int(width_tok), int(height_tok)
-    except ValueError:
+    if not (width_tok.isdigit() and height_tok.isdigit()):  # int() would take "+3" or "1_0"
         raise ValueError(
             f"{path}: PFM width/height must be integers, got {width_tok!r} {height_tok!r}"
-        ) from None
+        )
+    width, height = int(width_tok), int(height_tok)
     if width <= 0 or height <= 0:
         raise ValueError(f"{path}: PFM width/height must be positive, got {width}x{height}")
     try:
@@ -71,16 +76,24 @@ def read_pfm(path: PathLike) -> torch.Tensor:
     if scale == 0.0 or not np.isfinite(scale):
         raise ValueError(f"{path}: PFM scale must be finite and non-zero, got {scale}")
     channels = _PFM_CHANNELS[magic]
-    count = width * height * channels
-    offset = header.end()
-    available = len(data) - offset
-    if available < 4 * count:
+    size = 4 * width * height * channels
+    # The data are the last `size` bytes; what lies between them and the scale must be the
+    # header's terminating whitespace ("\n", "\r\n", ...), else the data would be read shifted.
+    after = len(data) - header.end()
+    offset = len(data) - size
+    if after <= size:
         raise ValueError(
-            f"{path}: PFM data truncated: {width}x{height}x{channels} float32 need {4 * count} "
-            f"bytes, found {available}"
+            f"{path}: PFM data truncated: {width}x{height}x{channels} float32 need {size} "
+            f"bytes after the header, found {max(after - 1, 0)}"
+        )
+    if not data[header.end() : offset].isspace():
+        raise ValueError(
+            f"{path}: PFM data size does not match the header: {width}x{height}x{channels} "
+            f"float32 need {size} bytes after the whitespace that ends the header, found "
+            f"{after} bytes after the scale"
         )
     dtype = np.dtype("<f4" if scale < 0 else ">f4")
-    values = np.frombuffer(data, dtype=dtype, count=count, offset=offset)
+    values = np.frombuffer(data, dtype=dtype, count=size // 4, offset=offset)
     image = values.reshape(height, width, channels)[::-1]  # stored bottom-to-top
     return torch.from_numpy(image.astype(np.float32).transpose(2, 0, 1).copy())
 
@@ -118,7 +131,7 @@ def _open_image(path: Path) -> Image.Image:
         image.load()  # decode now so that truncation surfaces here, with the file name
     except FileNotFoundError:
         raise
-    except (OSError, SyntaxError, ValueError) as error:
+    except Exception as error:  # Pillow raises many types (DecompressionBombError, EOFError...)
         raise ValueError(f"{path}: cannot decode image: {error}") from None
     return image
 
@@ -129,12 +142,21 @@ def read_png_array(path: PathLike) -> np.ndarray:
 
 
 def read_image(path: PathLike) -> torch.Tensor:
-    """Read an image as RGB float32 ``[3, H, W]`` in [0, 1] (grey and 16-bit images included)."""
+    """Read an image as RGB float32 ``[3, H, W]`` in [0, 1] (grey and 16-bit images included).
+
+    Float images (mode ``F``, e.g. float TIFF) keep their values, which must lie in [0, 1].
+    """
     path = Path(path)
     image = _open_image(path)
-    if image.mode in ("I;16", "I;16B", "I;16L", "I"):
-        grey = np.asarray(image).astype(np.float32) / 65535.0
-        array = np.repeat(grey[..., None], 3, axis=2)
+    scale = _GREY_SCALES.get(image.mode)
+    if scale is not None:
+        raw = np.asarray(image).astype(np.float32)
+        if not (np.isfinite(raw).all() and raw.min() >= 0 and raw.max() <= scale):
+            raise ValueError(
+                f"{path}: {image.mode!r} image values must lie in [0, {scale:g}], "
+                f"got [{raw.min():g}, {raw.max():g}]"
+            )
+        array = np.repeat((raw / scale)[..., None], 3, axis=2)
     else:
         array = np.asarray(image.convert("RGB")).astype(np.float32) / 255.0
     return torch.from_numpy(array.transpose(2, 0, 1).copy())
@@ -235,8 +257,12 @@ def _parse_matrix(path: Path, key: str, text: str) -> tuple[tuple[float, float, 
 def read_middlebury_calibration(path: PathLike) -> MiddleburyCalibration:
     """Parse a Middlebury 2014 ``calib.txt`` (``key=value`` lines) into a typed record."""
     path = Path(path)
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as error:
+        raise ValueError(f"{path}: calib.txt is not UTF-8 text ({error})") from None
     entries: dict[str, str] = {}
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
             continue
         key, sep, value = line.partition("=")
@@ -263,9 +289,14 @@ def read_middlebury_calibration(path: PathLike) -> MiddleburyCalibration:
 
     def number(key: str, kind: type) -> float | int:
         try:
-            return kind(entries[key]) if kind is float else kind(float(entries[key]))
+            value = float(entries[key])
         except ValueError:
             raise ValueError(f"{path}: {key} must be a number, got {entries[key]!r}") from None
+        # int(inf) would raise an OverflowError that does not name the file; int(2.5) is 2.
+        if not np.isfinite(value) or (kind is int and not value.is_integer()):
+            what = "an integer" if kind is int else "a finite number"
+            raise ValueError(f"{path}: {key} must be {what}, got {entries[key]!r}")
+        return kind(value)
 
     return MiddleburyCalibration(
         cam0=_parse_matrix(path, "cam0", entries["cam0"]),

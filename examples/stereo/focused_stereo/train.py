@@ -54,6 +54,7 @@ from focused_stereo.checkpoint import (
     config_differences,
     load_state_into,
     read_checkpoint,
+    remove_stale_temporaries,
     restore_rng,
 )
 from focused_stereo.config import TrainConfig, config_to_dict, save_config
@@ -267,6 +268,8 @@ class _Trainer:
     # -- start / resume --------------------------------------------------------------------------
     def start(self, resume: bool) -> None:
         cfg, ctx = self.cfg, self.ctx
+        if ctx.is_main:  # what a process killed while saving left behind
+            remove_stale_temporaries(self.checkpoint_dir)
         if resume:
             self._resume()
         else:

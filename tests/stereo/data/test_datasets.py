@@ -251,3 +251,75 @@ def test_workers_reproduce_the_single_process_samples(trees):
     loader = DataLoader(data, batch_size=1, num_workers=2, shuffle=False)
     for expected, batch in zip(alone, loader, strict=True):
         assert torch.equal(batch.left[0], expected)
+
+
+# -- ground truth the readers must not turn into targets ------------------------------------------
+@pytest.mark.parametrize("dataset", ["flyingthings", "middlebury"])
+def test_colour_pfm_is_refused_as_disparity(trees, dataset):
+    if dataset == "flyingthings":
+        root = trees.flyingthings(sequences=(("A", "0000"),), frames=(6,))
+        path, data = root / "disparity/TRAIN/A/0000/left/0006.pfm", FlyingThings3D(root)
+    else:
+        root = trees.middlebury(scenes=("Adirondack",))
+        path, data = root / "trainingF/Adirondack/disp0.pfm", Middlebury2014(root)
+    height, width = data[0].left.shape[-2:]
+    write_pfm(path, np.ones((3, height, width), np.float32))  # 'PF': once read as channel 0
+    with pytest.raises(ValueError, match="must have 1 channel") as info:
+        data[0]
+    assert str(path) in str(info.value)
+
+
+@pytest.mark.parametrize("dataset", ["flyingthings", "middlebury"])
+def test_negative_and_non_finite_disparities_are_invalid(trees, dataset):
+    values = np.array([-1.0, -np.inf, np.nan, np.inf, 0.0, 2.5], np.float32)
+    if dataset == "flyingthings":
+        root = trees.flyingthings(sequences=(("A", "0000"),), frames=(6,), size=(1, 6))
+        write_pfm(root / "disparity/TRAIN/A/0000/left/0006.pfm", values[None])
+        data = FlyingThings3D(root)
+    else:
+        root = trees.middlebury(scenes=("Adirondack",), size=(1, 6))
+        write_pfm(root / "trainingF/Adirondack/disp0.pfm", values[None])
+        data = Middlebury2014(root)
+    sample = data[0]
+    assert sample.valid.flatten().tolist() == [False, False, False, False, True, True]
+    assert sample.disparity.flatten().tolist() == [0, 0, 0, 0, 0, 2.5]
+
+
+def test_the_base_invalidates_whatever_a_reader_calls_valid(tmp_path):
+    class Negative(StereoDataset):
+        def index(self):
+            return [PairFiles("a", tmp_path / "l.png", tmp_path / "r.png", tmp_path / "d", {})]
+
+        def read_disparity(self, path):
+            return torch.tensor([[[-0.5, 1.0, float("nan")]]]), torch.ones(1, 1, 3, dtype=bool)
+
+    for side in "lr":
+        Image.fromarray(np.zeros((1, 3, 3), np.uint8)).save(tmp_path / f"{side}.png")
+    sample = Negative(tmp_path)[0]
+    assert sample.valid.flatten().tolist() == [False, True, False]
+    assert sample.disparity.flatten().tolist() == [0, 1, 0]
+
+
+# -- Middlebury calibration and scene lists -------------------------------------------------------
+@pytest.mark.parametrize(("key", "value"), [("width", 9), ("height", 5)])
+def test_middlebury_calibration_of_another_size_names_calib(trees, key, value):
+    root = trees.middlebury(scenes=("Adirondack",))  # 6x8 images
+    calib = root / "trainingF/Adirondack/calib.txt"
+    default = {"width": 8, "height": 6}[key]
+    calib.write_text(calib.read_text().replace(f"{key}={default}\n", f"{key}={value}\n"))
+    with pytest.raises(ValueError, match=f"{key}={value}") as info:
+        Middlebury2014(root)[0]
+    assert str(calib) in str(info.value) and "im0.png is 8x6" in str(info.value)
+
+
+def test_middlebury_repeated_scene_is_refused(trees):
+    root = trees.middlebury()
+    with pytest.raises(ValueError, match="Motorcycle more than once"):
+        Middlebury2014(root, scenes=["Motorcycle", "Adirondack", "Motorcycle"])
+
+
+def test_match_pairs_refuses_two_files_with_one_key(tmp_path):
+    a, b, c = tmp_path / "a_L.png", tmp_path / "A_L.png", tmp_path / "a_R.png"
+    with pytest.raises(ValueError, match="same sample key 'a'") as info:
+        StereoDataset.match_pairs([a, b], [c], key=lambda p: p.name[0].lower())
+    assert str(a) in str(info.value) and str(b) in str(info.value)

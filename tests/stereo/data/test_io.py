@@ -1,6 +1,7 @@
 """PFM, KITTI PNG, image and calib.txt readers: round trips, known bytes, every error."""
 
 import struct
+import zlib
 
 import numpy as np
 import pytest
@@ -56,6 +57,23 @@ def test_pfm_known_bytes_little_endian_colour(tmp_path):
     np.testing.assert_array_equal(image[:, 0, 1].numpy(), [3.5, 4.5, 5.5])
 
 
+@pytest.mark.parametrize(
+    "header",
+    [
+        b"Pf\r\n2 1\r\n-1.0\r\n",  # CRLF line ends
+        b"Pf \n2  1 \n-1.0 \n",  # trailing spaces before each line end
+        b"Pf\n2\t1\n-1.0\n\n",  # a tab, and an empty line before the data
+        b"Pf 2 1 -1.0 ",  # one line, ended by a space
+    ],
+    ids=["crlf", "trailing-spaces", "tab-and-blank-line", "one-line"],
+)
+def test_pfm_known_bytes_header_whitespace(tmp_path, header):
+    # the data start where the header's whitespace ends, not one byte into it (values ~1e-44)
+    path = tmp_path / "spaced.pfm"
+    path.write_bytes(header + struct.pack("<2f", 1.5, -2.5))
+    np.testing.assert_array_equal(read_pfm(path).numpy(), [[[1.5, -2.5]]])
+
+
 def test_write_pfm_accepts_tensors_and_2d(tmp_path):
     data = torch.arange(12, dtype=torch.float64).reshape(3, 4)
     write_pfm(tmp_path / "t.pfm", data)
@@ -71,10 +89,15 @@ def test_write_pfm_accepts_tensors_and_2d(tmp_path):
     [
         (b"P6\n2 2\n-1\n" + bytes(16), "not a PFM file"),
         (b"Pf\n2 x\n-1\n" + bytes(16), "must be integers"),
+        (b"Pf\n+2 2\n-1\n" + bytes(16), "must be integers"),
+        (b"Pf\n1_0 1\n-1\n" + bytes(40), "must be integers"),
         (b"Pf\n0 2\n-1\n", "must be positive"),
         (b"Pf\n2 2\nabc\n" + bytes(16), "scale must be a number"),
         (b"Pf\n2 2\n0.0\n" + bytes(16), "non-zero"),
         (b"Pf\n2 2\n-1\n" + bytes(15), "truncated"),
+        (b"Pf\n2 2\n-1\n" + bytes(17), "does not match"),  # one byte too many
+        (b"PF\n2 2\n-1\n" + bytes(16), "truncated"),  # colour needs 3x the data
+        (b"Pf\n1 1\n-1\n" + bytes(8), "does not match"),
         (b"Pf\n2", "header is incomplete"),
         (b"", "header is incomplete"),
     ],
@@ -145,6 +168,36 @@ def test_read_image_modes(tmp_path):
     assert read_image(tmp_path / "rgba.png").shape == (3, 1, 2)
 
 
+def test_read_image_keeps_float_values(tmp_path):
+    Image.fromarray(np.array([[0.0, 0.5, 1.0]], np.float32)).save(tmp_path / "float.tif")
+    image = read_image(tmp_path / "float.tif")
+    assert image.shape == (3, 1, 3)
+    np.testing.assert_array_equal(image[:, 0].numpy(), [[0, 0.5, 1]] * 3)  # not 0.5 -> 0
+    Image.fromarray(np.array([[0.5, 2.0]], np.float32)).save(tmp_path / "bright.tif")
+    with pytest.raises(ValueError, match=r"must lie in \[0, 1\], got \[0.5, 2\]") as info:
+        read_image(tmp_path / "bright.tif")
+    assert str(tmp_path / "bright.tif") in str(info.value)
+
+
+def _png_header(width: int, height: int) -> bytes:
+    """A PNG with only its IHDR (8-bit grey) and IEND chunks."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        crc = struct.pack(">I", zlib.crc32(kind + data))
+        return struct.pack(">I", len(data)) + kind + data + crc
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IEND", b"")
+
+
+def test_read_image_decompression_bomb_names_file(tmp_path):
+    path = tmp_path / "huge.png"
+    path.write_bytes(_png_header(20000, 20000))  # 400 megapixels; Pillow refuses at open
+    with pytest.raises(ValueError, match="decompression bomb") as info:
+        read_image(path)
+    assert str(path) in str(info.value)
+
+
 def test_read_image_errors(tmp_path):
     (tmp_path / "junk.png").write_bytes(b"not an image at all")
     with pytest.raises(ValueError, match="junk.png"):
@@ -175,6 +228,9 @@ def test_middlebury_calibration(tmp_path):
         (("vmin=31\n", ""), "lacks vmin"),
         (("cam0=[3997.684 0 1176.728; 0 3997.684 1011.728; 0 0 1]", "cam0=[1 2; 3 4]"), "3x3"),
         (("isint=0", "isint 0"), "not 'key=value'"),
+        (("width=2", "width=inf"), "width must be an integer"),  # was an OverflowError
+        (("width=2", "width=2.5"), "width must be an integer"),  # was read as 2
+        (("doffs=1", "doffs=nan"), "doffs must be a finite number"),
     ],
 )
 def test_middlebury_calibration_errors(tmp_path, replace, problem):
@@ -186,5 +242,13 @@ def test_middlebury_calibration_errors(tmp_path, replace, problem):
     path = tmp_path / "calib.txt"
     path.write_text(text.replace(*replace))
     with pytest.raises(ValueError, match=problem) as info:
+        read_middlebury_calibration(path)
+    assert str(path) in str(info.value)
+
+
+def test_middlebury_calibration_not_utf8_names_file(tmp_path):
+    path = tmp_path / "calib.txt"
+    path.write_bytes(b"cam0=[1 0 0; 0 1 0; 0 0 1]\ndoffs=\xff\xfe\n")
+    with pytest.raises(ValueError, match="not UTF-8") as info:
         read_middlebury_calibration(path)
     assert str(path) in str(info.value)

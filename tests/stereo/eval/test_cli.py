@@ -6,8 +6,9 @@ import math
 import numpy as np
 import pytest
 import torch
-from focused_stereo.checkpoint import load_model
+from focused_stereo.checkpoint import atomic_save, load_model, read_checkpoint
 from focused_stereo.cli import main
+from focused_stereo.config import config_to_dict
 from focused_stereo.flying_shapes import FlyingShapes
 from focused_stereo.io import read_pfm
 from focused_stereo.metrics import DisparityEvaluator
@@ -183,10 +184,11 @@ def test_corrupt_checkpoint_keeps_earlier_report(tmp_path, capsys):
 
 
 def test_checkpoint_of_another_model_configuration(runs, tmp_path, capsys):
-    state = torch.load(_checkpoint(runs, "focused"), weights_only=True)
+    state = read_checkpoint(_checkpoint(runs, "focused"))
+    state["config"] = config_to_dict(state["config"])
     state["config"]["model"]["width"] = 0.125  # the weights are those of width 0.0625
     other = tmp_path / "other.pt"
-    torch.save(state, other)
+    atomic_save(state, other)
     assert main(["predict", "--checkpoint", str(other), "a.png", "b.png",
                  "--out", str(tmp_path / "p")]) == 2
     assert "another model configuration" in _one_line_error(capsys, "predict")

@@ -1,26 +1,48 @@
-"""Checkpoints: atomic writes, one-line errors for bad files, model loading, RNG round trip."""
+"""Checkpoints: atomic writes, checksums, one-line errors for bad files, model loading, RNG."""
 
+import io
+import os
 import random
+import re
+import time
 
 import numpy as np
 import pytest
 import torch
 from focused_stereo.checkpoint import (
+    FORMAT,
     atomic_save,
     capture_rng,
     load_model,
     read_checkpoint,
+    remove_stale_temporaries,
     restore_rng,
 )
 from focused_stereo.config import config_to_dict
 from focused_stereo.errors import CheckpointError, UserError
 
 
+def _payload(path):
+    """The dict atomic_save was given, read from its envelope."""
+    envelope = torch.load(path, weights_only=True)
+    assert set(envelope) == {"format", "version", "sha256", "payload"}
+    assert (envelope["format"], envelope["version"]) == (FORMAT, 2)
+    assert envelope["payload"].dtype == torch.uint8  # not bytes: loadable before torch 2.5
+    return torch.load(io.BytesIO(envelope["payload"].numpy().tobytes()), weights_only=True)
+
+
+def _editable(path):
+    """A checkpoint's payload with its config as plain types again, for editing and re-saving."""
+    state = read_checkpoint(path)
+    state["config"] = config_to_dict(state["config"])
+    return state
+
+
 def test_atomic_save_replaces_the_file_and_leaves_no_temporary(tmp_path):
     path = tmp_path / "sub" / "state.pt"
     atomic_save({"a": torch.ones(2)}, path)
     atomic_save({"a": torch.zeros(2)}, path)
-    assert torch.equal(torch.load(path, weights_only=True)["a"], torch.zeros(2))
+    assert torch.equal(_payload(path)["a"], torch.zeros(2))
     assert [p.name for p in path.parent.iterdir()] == ["state.pt"]
 
 
@@ -29,7 +51,7 @@ def test_failed_save_keeps_the_previous_file(tmp_path):
     atomic_save({"a": torch.ones(2)}, path)
     with pytest.raises(Exception):  # noqa: B017 - pickling a lambda fails inside torch.save
         atomic_save({"a": lambda: None}, path)
-    assert torch.equal(torch.load(path, weights_only=True)["a"], torch.ones(2))
+    assert torch.equal(_payload(path)["a"], torch.ones(2))
     assert [p.name for p in tmp_path.iterdir()] == ["state.pt"]
 
 
@@ -57,6 +79,73 @@ def test_corrupt_checkpoint(straight_run, tmp_path, damage):
     assert message.startswith(f"{path}: not a readable checkpoint")
 
 
+@pytest.mark.parametrize("where", [0.03, 0.1, 0.5, 0.9])
+def test_damaged_checkpoint_is_refused(straight_run, tmp_path, where):
+    # torch.load does not check the zip CRCs: without the checksum such files load garbage weights
+    _, result = straight_run
+    data = bytearray(result.checkpoint.read_bytes())
+    start = int(len(data) * where)
+    data[start : start + 4096] = bytes(b ^ 0xFF for b in data[start : start + 4096])
+    path = tmp_path / "damaged.pt"
+    path.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError) as info:
+        read_checkpoint(path)
+    assert _one_line(info.value).startswith(f"{path}: ")
+    with pytest.raises(CheckpointError, match=re.escape(str(path))):
+        load_model(path)
+
+
+def test_checksum_mismatch_is_named(tmp_path):
+    path = tmp_path / "state.pt"
+    atomic_save({"a": torch.ones(2)}, path)
+    envelope = torch.load(path, weights_only=True)
+    envelope["sha256"] = "0" * 64
+    torch.save(envelope, path)
+    with pytest.raises(CheckpointError) as info:
+        read_checkpoint(path)
+    assert _one_line(info.value) == f"{path}: checkpoint is damaged (SHA-256 does not match)"
+
+
+def test_version_1_checkpoint_loads_with_a_warning(straight_run, tmp_path):
+    cfg, result = straight_run
+    state = _editable(result.checkpoint)
+    state["version"] = 1
+    path = tmp_path / "old.pt"
+    torch.save(state, path)  # version 1: the payload itself, no envelope
+    with pytest.warns(UserWarning, match=f"{re.escape(str(path))}: .*has no checksum"):
+        old = read_checkpoint(path)
+    assert old["step"] == 4 and old["config"] == cfg
+    with pytest.warns(UserWarning, match="no checksum"):
+        model, _ = load_model(path)
+    new, _ = load_model(result.checkpoint)
+    assert all(
+        torch.equal(a, b)
+        for a, b in zip(model.state_dict().values(), new.state_dict().values(), strict=True)
+    )
+
+
+def test_remove_stale_temporaries(tmp_path):
+    atomic_save({"a": torch.ones(2)}, tmp_path / "last.pt")
+    stale = tmp_path / ".last.pt.k2_x9abc.tmp"  # left by a writer killed 2 minutes ago
+    fresh = tmp_path / ".last.pt.q1w2e3r4.tmp"  # a writer may still be busy with it
+    kept = [
+        tmp_path / "last.pt",
+        fresh,
+        tmp_path / ".step_0000002.pt.tmp",  # not atomic_save's naming
+        tmp_path / "notes.abcdefgh.tmp",
+    ]
+    for path in (stale, *kept[1:]):
+        path.write_bytes(b"partial")
+    (tmp_path / ".dir.abcdefgh.tmp").mkdir()
+    kept.append(tmp_path / ".dir.abcdefgh.tmp")
+    past = time.time() - 120
+    for path in (stale, *kept[2:]):
+        os.utime(path, (past, past))
+    assert remove_stale_temporaries(tmp_path) == [stale]
+    assert sorted(tmp_path.iterdir()) == sorted(kept)
+    assert remove_stale_temporaries(tmp_path / "absent") == []
+
+
 def test_foreign_file_and_other_versions(tmp_path):
     path = tmp_path / "foreign.pt"
     torch.save({"state_dict": {}}, path)
@@ -69,10 +158,10 @@ def test_foreign_file_and_other_versions(tmp_path):
 
 def test_weights_for_another_model_configuration(straight_run, tmp_path):
     cfg, result = straight_run
-    state = torch.load(result.checkpoint, weights_only=True)
+    state = _editable(result.checkpoint)
     state["config"]["model"]["width"] = 0.125  # the stored weights no longer fit
     path = tmp_path / "edited.pt"
-    torch.save(state, path)
+    atomic_save(state, path)
     with pytest.raises(CheckpointError) as info:
         load_model(path)
     assert "made for another model configuration" in _one_line(info.value)
@@ -93,6 +182,7 @@ def test_checkpoint_holds_everything_a_resume_needs(straight_run):
     cfg, result = straight_run
     state = read_checkpoint(result.checkpoint)
     assert state["config"] == cfg and state["step"] == 4
+    assert _payload(result.checkpoint)["step"] == 4  # the trainer writes checksummed envelopes
     assert state["data"] == {"seed": 0, "epoch": 1, "batch": 1, "world_size": 1}
     assert set(state["rng"]) == {"python", "numpy", "torch", "cuda"}
     assert state["optimizer"]["state"] and state["scheduler"]["last_epoch"] == 4
