@@ -37,7 +37,7 @@ from focused_loss.metrics import (
     auc_ratio,
     ause,
     default_fractions,
-    optimal_auc,
+    oracle_auc,
     roc_curve,
     sparsification_curve,
 )
@@ -46,7 +46,8 @@ X_RANGE = (-3.0, 3.0)
 # Noise from 0.3 to 3.0: the paper's map b = 5 - 4c spans [1, 5], so most errors fall inside the
 # range where the optimal confidence (5 - e) / 4 still tells them apart.
 SIGMA_MIN, SIGMA_MAX = 0.3, 3.0
-CURVE_COLOURS = {"focused-l1": "tab:red", "focused-l2": "tab:blue", "focused-l1-exp": "tab:green"}
+CURVE_COLOURS = {"focused-l1": "tab:red", "focused-l2": "tab:blue", "focused-l1-exp": "tab:green",
+                 "focused-l1-paper": "tab:orange"}
 THRESHOLD = 1.0  # a test point is "wrong" above this absolute error, for the ROC / AUC ratio
 
 
@@ -141,7 +142,7 @@ class Result:
     random: Tensor | None = None  # ... of a random ranking
     ause: float | None = None  # area between curve and oracle; 0 is perfect
     ause_random: float | None = None
-    auc_ratio: float | None = None  # the paper's AUC_opt / AUC at THRESHOLD
+    auc_ratio: float | None = None  # AUC_opt / AUC at THRESHOLD, both on the same densities
     scale: Tensor | None = None  # learned b(c) on the test points
 
 
@@ -169,14 +170,15 @@ def evaluate(
     result.ause_random = float(ause(random, error))
     error_rate = float((error > THRESHOLD).double().mean())
     roc_auc = auc(roc_curve(confidence, error, threshold=THRESHOLD))
-    result.auc_ratio = float(auc_ratio(optimal_auc(error_rate), float(roc_auc)))
+    result.auc_ratio = float(auc_ratio(oracle_auc(error_rate), float(roc_auc)))
     result.scale = variance(confidence)
     return result
 
 
 def run(*, quick: bool = False, seed: int = 0, device: str | torch.device = "cpu") -> dict:
-    """Train the L1 baseline, FocusedL1 / FocusedL2 with the paper's map, and FocusedL1 with an
-    exponential map; return a :class:`Result` per name, plus ``"data"``: test ``(x, y, sigma)``."""
+    """Train the L1 baseline, FocusedL1 / FocusedL2 with the paper's map, FocusedL1 with an
+    exponential map, and the paper's loss exactly (no logit penalty); return a :class:`Result`
+    per name, plus ``"data"``: test ``(x, y, sigma)``."""
     budget = QUICK if quick else FULL
     generator = torch.Generator().manual_seed(seed)
     x_train, y_train, _ = make_data(budget.train_size, generator=generator)
@@ -185,8 +187,9 @@ def run(*, quick: bool = False, seed: int = 0, device: str | torch.device = "cpu
     x_test, y_test = x_test.to(device), y_test.to(device)
 
     # gamma = 0 (uniform prior): the paper's best confidence ranking. The paper's map spans
-    # b in [1, 5], so errors below 1 all get full confidence; the exponential map spans the
-    # errors this data produces and keeps ranking them.
+    # b in [1, 5], so with the paper's loss (logit_penalty=0, last) every error below 1 has the
+    # optimum c = 1 and those points end up tied at a saturated confidence; the default logit
+    # penalty keeps ranking them, and so does an exponential map that spans this data's errors.
     linear = LinearVariance(k=4.0, a=5.0)
     exponential = ExponentialVariance(b_min=0.1, b_max=5.0)
     setups = {
@@ -194,6 +197,8 @@ def run(*, quick: bool = False, seed: int = 0, device: str | torch.device = "cpu
         "focused-l1": (FocusedL1(variance=linear, prior=UniformPrior()), linear),
         "focused-l2": (FocusedL2(variance=linear, prior=UniformPrior()), linear),
         "focused-l1-exp": (FocusedL1(variance=exponential, prior=UniformPrior()), exponential),
+        "focused-l1-paper": (FocusedL1(variance=linear, prior=UniformPrior(), logit_penalty=0.0),
+                             linear),
     }
     results = {}
     for offset, (name, (loss_fn, var)) in enumerate(setups.items()):
@@ -206,15 +211,15 @@ def run(*, quick: bool = False, seed: int = 0, device: str | torch.device = "cpu
 
 
 def print_table(results: dict) -> None:
-    header = f"{'loss':<12} {'MAE':>7} {'AUSE':>7} {'AUSE random':>12} {'AUSE/random':>12}"
+    header = f"{'loss':<18} {'MAE':>7} {'AUSE':>7} {'AUSE random':>12} {'AUSE/random':>12}"
     print(header + f" {'AUC ratio':>10}")
     for name, r in results.items():
         if name == "data":
             continue
         if r.curve is None:
-            print(f"{name:<15} {r.mae:7.4f} {'-':>7} {'-':>12} {'-':>12} {'-':>10}")
+            print(f"{name:<18} {r.mae:7.4f} {'-':>7} {'-':>12} {'-':>12} {'-':>10}")
         else:
-            print(f"{name:<15} {r.mae:7.4f} {r.ause:7.4f} {r.ause_random:12.4f} "
+            print(f"{name:<18} {r.mae:7.4f} {r.ause:7.4f} {r.ause_random:12.4f} "
                   f"{r.ause / r.ause_random:12.3f} {r.auc_ratio:10.3f}")
     print("AUSE: area between a ranking's sparsification curve and the oracle's (lower is "
           f"better). AUC ratio: AUC_opt / AUC of the ROC at error > {THRESHOLD:g} (higher is "

@@ -10,9 +10,8 @@ import torch
 EXAMPLE = (Path(__file__).resolve().parents[2] / "examples" / "regression"
            / "heteroscedastic_regression.py")
 
-# Measured in quick mode, seeds 0, 1, 2: AUSE / AUSE_random = 0.34-0.37 with the paper's map and
-# 0.22-0.23 with the exponential one. The margin leaves room for other platforms while still
-# failing for a confidence that carries little information (a random one gives a ratio near 1).
+# The margin leaves room for other platforms while still failing for a confidence that carries
+# little information (a random one gives a ratio near 1); measured values are in docs/extending.
 MAX_AUSE_RATIO = 0.6
 
 
@@ -34,7 +33,7 @@ def results():
         torch.set_num_threads(threads)
 
 
-@pytest.mark.parametrize("name", ["focused-l1", "focused-l2", "focused-l1-exp"])
+@pytest.mark.parametrize("name", ["focused-l1", "focused-l2", "focused-l1-exp", "focused-l1-paper"])
 def test_learned_confidence_beats_random_ranking(results, name):
     r = results[name]
     assert r.ause < MAX_AUSE_RATIO * r.ause_random, (r.ause, r.ause_random)
@@ -42,15 +41,18 @@ def test_learned_confidence_beats_random_ranking(results, name):
     assert r.curve[12] < 0.67 * r.curve[0], r.curve
 
 
-def test_exponential_map_keeps_ranking_small_errors(results):
-    # The paper's map saturates at b = 1, so it cannot rank errors below 1; the exponential map
-    # spans [0.1, 5] and must do measurably better.
-    assert results["focused-l1-exp"].ause < 0.85 * results["focused-l1"].ause
+def test_logit_penalty_and_exponential_map_keep_ranking_small_errors(results):
+    # With the paper's loss the optimum for every error below 1 is c = 1, so those points end up
+    # tied at a saturated confidence; the default logit penalty, and an exponential map spanning
+    # [0.1, 5], keep ordering them and must do measurably better.
+    paper = results["focused-l1-paper"].ause
+    assert results["focused-l1"].ause < 0.85 * paper
+    assert results["focused-l1-exp"].ause < 0.85 * paper
 
 
 def test_focused_losses_keep_the_l1_accuracy(results):
     baseline = results["l1"].mae
-    for name in ("focused-l1", "focused-l2", "focused-l1-exp"):
+    for name in ("focused-l1", "focused-l2", "focused-l1-exp", "focused-l1-paper"):
         assert results[name].mae < 1.05 * baseline, (name, results[name].mae, baseline)
 
 
