@@ -134,10 +134,6 @@ CPU_BUDGETS: dict[str, CpuBudget] = {
     "default": CpuBudget(pretrain_iterations=2300, iterations=700, batch_size=8, size=(64, 128),
                          width=0.25, max_displacement=12, max_disparity=40.0, train_scenes=16384,
                          test_images=32, lr=1e-3, finetune_lr=5e-4, clip_grad_norm=25.0),
-    # The default's steps doubled (the study's longer budget).
-    "double": CpuBudget(pretrain_iterations=4600, iterations=1400, batch_size=8, size=(64, 128),
-                        width=0.25, max_displacement=12, max_disparity=40.0, train_scenes=16384,
-                        test_images=32, lr=1e-3, finetune_lr=5e-4, clip_grad_norm=25.0),
     "quick": CpuBudget(pretrain_iterations=250, iterations=80, batch_size=8, size=(64, 128),
                        width=0.25, max_displacement=12, max_disparity=40.0, train_scenes=4096,
                        test_images=16, lr=1e-3, finetune_lr=5e-4, clip_grad_norm=25.0),

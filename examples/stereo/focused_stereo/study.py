@@ -65,9 +65,21 @@ class _Task:
 def _train_task(task: _Task) -> tuple[str, float]:
     cfg = load_config(PRESET, overrides=list(task.overrides))
     resume = (task.run_dir / "checkpoints" / "last.pt").exists()
-    start = time.perf_counter()
     result = train(cfg, task.run_dir, resume=resume, progress=False)
-    return str(result.checkpoint), time.perf_counter() - start
+    return str(result.checkpoint), _training_seconds(task.run_dir / "log.jsonl")
+
+
+def _training_seconds(log: Path) -> float:
+    """Time spent in training steps, from the run's own log (steps between two training lines
+    over the logged speed), so that a resumed run reports how long it trained, not its resume."""
+    seconds, previous = 0.0, 0
+    for line in log.read_text().splitlines():
+        entry = json.loads(line)
+        if entry.get("kind") == "train" and entry.get("steps_per_s"):
+            # steps repeated after a resume from an older checkpoint are counted once
+            seconds += max(0, entry["step"] - previous) / entry["steps_per_s"]
+            previous = max(previous, entry["step"])
+    return round(seconds, 1)
 
 
 def _one_thread() -> None:
@@ -239,7 +251,10 @@ def run_study(
         "budget": {"name": budget, "pretrain_iterations": pretrain_steps,
                    "iterations": finetune_steps,
                    "test_images": spec.test_images if test_images is None else test_images,
-                   "jobs": jobs, "wall_seconds": round(time.perf_counter() - start, 1)},
+                   "jobs": jobs,
+                   # this invocation (a continued study skips what earlier ones finished)
+                   "wall_seconds": round(time.perf_counter() - start, 1),
+                   "training_seconds": round(sum(r["train_seconds"] for r in runs), 1)},
         "seeds": list(range(seeds)),
         "gammas": list(gammas),
         "paper_loss_gammas": list(paper_loss_gammas),
