@@ -29,13 +29,16 @@ def naive_focused_l1(pred, target, logits, mask, k=4.0, a=5.0, gamma=1.0):
     return (per_pixel * weight).sum() / weight.sum()
 
 
-def saved_bytes(fn) -> int:
-    """Bytes of distinct tensors autograd saves for backward while running ``fn``."""
+def saved_bytes(fn, inputs) -> int:
+    """Bytes of distinct tensors autograd saves for backward while running ``fn``, leaving out
+    the storages of ``inputs``: a saved reference to an input holds no memory of its own."""
+    own = {t.untyped_storage().data_ptr() for t in inputs}
     seen: dict[int, int] = {}
 
     def pack(t):
         storage = t.untyped_storage()
-        seen[storage.data_ptr()] = storage.nbytes()
+        if storage.data_ptr() not in own:
+            seen[storage.data_ptr()] = storage.nbytes()
         return t
 
     with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
@@ -126,7 +129,7 @@ def main() -> None:
           f"{'median ms':>10s} {'x l1':>6s} {'fwd ms':>7s} {'bwd ms':>7s} "
           f"{'saved MB':>9s} {'maps':>5s}")
     for name, (fn, _) in cases.items():
-        saved = saved_bytes(fn)
+        saved = saved_bytes(fn, (pred, target, logits, var, mask))
         print(f"{name:34s} {wall[name] * 1e3:8.2f} {wall[name] / wall[base]:6.2f} "
               f"{cpu[name] * 1e3:8.2f} {cpu[name] / cpu[base]:6.2f} "
               f"{median[name] * 1e3:10.2f} {median[name] / median[base]:6.2f} "

@@ -20,14 +20,25 @@ Implementation notes, shared by every loss here:
   gets weight zero, so it contributes exactly zero to the loss and to every gradient. A NaN
   *prediction* is not hidden: it shows in the loss.
 * The elementwise math and its derivatives are fused into one :class:`torch.autograd.Function`
-  that computes the gradients during the forward pass and saves only them: one full-size map per
-  input that needs a gradient (prediction and confidence, so two for training). Its backward is a
-  single multiplication. It is differentiable once: double backward (``create_graph=True``
-  followed by another backward) raises a ``RuntimeError``. In eager CPU execution the chain
-  runs over chunks of :math:`2^{17}` elements in a few reused scratch buffers that stay in cache;
-  on other devices, and under :func:`torch.compile` (which traces it once, as one graph), in one
-  piece. The paper's configuration (``LinearVariance`` with ``PowerPrior`` or ``UniformPrior``,
-  from logits) has a hand-fused closed form. Under ``torch.no_grad()`` no gradient work is done.
+  that computes the gradients during the forward pass. The only full-size tensors it creates
+  and saves for backward are these gradients: one map per input that needs a gradient
+  (prediction and confidence, so two for training). It also saves its inputs as they were passed
+  (before any dtype cast), for double backward: references, not copies, but they stay alive until
+  backward, an in-place change to one before backward makes backward raise (as with most torch
+  ops), and saved-tensor hooks such as :func:`torch.autograd.graph.save_on_cpu` pack them too.
+  Its backward is a single multiplication. In eager CPU execution the chain runs over chunks of
+  :math:`2^{17}` elements in a few reused scratch buffers that stay in cache; on other devices,
+  and under :func:`torch.compile` (which traces it once, as one graph), in one piece. The
+  paper's configuration (``LinearVariance`` with ``PowerPrior`` or ``UniformPrior``, from
+  logits) has a hand-fused closed form. Under ``torch.no_grad()`` no gradient work is done.
+* Double backward (``create_graph=True``, e.g. for a gradient penalty or a meta-learning step)
+  works in eager mode: a backward that runs in grad mode recomputes the loss from the saved
+  inputs as a plain composition of torch ops, built on the variance map's ``__call__`` and
+  ``log_b`` and the prior's ``neg_log_prob`` (for the closed-form configuration too), and returns
+  its autograd gradient, whose graph joins the inputs' own. That one backward costs what the
+  unfused composition costs, a forward and a backward with all their full-size intermediates; a
+  backward without ``create_graph`` uses the fused gradients only. Under :func:`torch.compile`
+  torch itself refuses double backward (AOTAutograd does not support it).
 * Computation runs in at least float32, also under :func:`torch.autocast`; gradients flow back in
   the inputs' dtypes.
 * Nothing here synchronises with the device. The value checks of ``validate_args=True`` (the
@@ -42,7 +53,6 @@ from typing import Literal, NamedTuple, cast
 
 import torch
 from torch import Tensor
-from torch.autograd.function import once_differentiable
 
 from ._checks import real_parameter
 from .priors import PowerPrior, Prior, UniformPrior
@@ -159,6 +169,10 @@ def focused_l1_loss(
     leaves it unchanged where the paper's optimum is interior (see :doc:`/concepts`).
     ``logit_penalty=0`` is the paper's loss exactly.
 
+    The loss is differentiable twice and more (eager mode): with ``create_graph=True`` the
+    gradient carries a graph, which that backward builds by recomputing the loss unfused, at the
+    time and memory cost of the plain composition (see the module notes).
+
     Args:
         pred: prediction :math:`f`.
         target: target :math:`y`; NaN and :math:`\pm\infty` entries are treated as invalid.
@@ -232,7 +246,7 @@ def focused_l2_loss(
                  \;\big[+ \tfrac12 \log 2\pi + \log Z\big]_{\text{full}}
 
     reduced over the valid elements by :func:`reduce_loss`. With :math:`b \equiv 1` and a uniform
-    prior this is half the squared error.
+    prior this is half the squared error. Double backward works as in :func:`focused_l1_loss`.
 
     Args:
         pred, target, confidence, logits, mask, variance, prior, reduction, validate_args:
@@ -272,7 +286,8 @@ def masked_l1_loss(
     r"""Plain L1 loss :math:`|y_i - f_i|` over valid elements, with the focused losses' signature.
 
     It is the no-confidence baseline: non-finite targets and masked elements are excluded exactly
-    as in :func:`focused_l1_loss`, so a model trained with either sees the same pixels.
+    as in :func:`focused_l1_loss`, so a model trained with either sees the same pixels. Its
+    second derivative is zero almost everywhere; double backward gives it, with a graph.
 
     Args:
         pred, target, mask, reduction, validate_args: as in :func:`focused_l1_loss`.
@@ -328,10 +343,9 @@ def _focused(
     if source is not None:
         dtype = torch.promote_types(dtype, source.dtype)
     dtype = torch.promote_types(dtype, torch.float32)
-    if mask is not None and mask.dtype != torch.bool:
-        mask = mask.to(dtype)
     spec = _KernelSpec(
         kind=kind,
+        dtype=dtype,
         variance=variance_map,
         prior=prior_obj,
         from_logits=logits is not None,
@@ -341,9 +355,9 @@ def _focused(
         grad_enabled=torch.is_grad_enabled(),
         closed_form=_closed_form(variance_map, prior_obj) if logits is not None else None,
     )
-    return _FusedFocusedLoss.apply(
-        pred.to(dtype), target.to(dtype), None if source is None else source.to(dtype), mask, spec
-    )
+    # The casts happen inside, so that the inputs saved for double backward are the caller's
+    # tensors and not full-size copies.
+    return _FusedFocusedLoss.apply(pred, target, source, mask, spec)
 
 
 class _KernelSpec(NamedTuple):
@@ -351,6 +365,7 @@ class _KernelSpec(NamedTuple):
     as a constant."""
 
     kind: str
+    dtype: torch.dtype  # of the computation: the inputs' promoted dtype, at least float32
     variance: VarianceMap
     prior: Prior
     from_logits: bool
@@ -399,11 +414,19 @@ class _FusedFocusedLoss(torch.autograd.Function):
     Every term is elementwise, so d loss_i / d input_i is known once the forward math is done.
     Saving those derivatives, already multiplied by the weight (one map per differentiable input,
     plus the mean's 1 / count as a scalar), is cheaper in time and memory than saving the
-    intermediates that autograd would keep.
+    intermediates that autograd would keep. The inputs are saved as well, as references, for a
+    backward in grad mode (double backward), which differentiates :func:`_differentiable_loss`.
     """
 
     @staticmethod
     def forward(ctx, pred, target, source, mask, spec):
+        ctx.spec = spec
+        inputs = (pred, target, source, mask)  # as given, for a backward in grad mode
+        pred, target = pred.to(spec.dtype), target.to(spec.dtype)
+        if source is not None:
+            source = source.to(spec.dtype)
+        if mask is not None and mask.dtype != torch.bool:
+            mask = mask.to(spec.dtype)
         shape = pred.shape
         need_pred = spec.grad_enabled and (ctx.needs_input_grad[0] or ctx.needs_input_grad[1])
         need_source = spec.grad_enabled and source is not None and ctx.needs_input_grad[2]
@@ -457,15 +480,16 @@ class _FusedFocusedLoss(torch.autograd.Function):
             # An empty mask gives 0 / 1 = 0 instead of 0 / 0, without a data-dependent branch.
             inv_count = torch.where(count > 0, count, torch.ones_like(count)).reciprocal()
         ctx.shapes = (shape, None if source is None else source.shape)
-        ctx.save_for_backward(grad_pred, grad_source, inv_count)
+        ctx.save_for_backward(grad_pred, grad_source, inv_count, *inputs)
         if per_element is not None:
             return per_element.view(shape)
         return total * inv_count if inv_count is not None else total
 
     @staticmethod
-    @once_differentiable
     def backward(ctx, grad_out):
-        grad_pred, grad_source, inv_count = ctx.saved_tensors
+        grad_pred, grad_source, inv_count, *inputs = ctx.saved_tensors
+        if torch.is_grad_enabled():  # create_graph=True: the gradient needs a graph
+            return _grad_with_graph(ctx.spec, ctx.needs_input_grad, grad_out, *inputs)
         shape, source_shape = ctx.shapes
         if inv_count is not None:  # "mean": a scalar times a scalar, no full-size work
             grad_out = grad_out * inv_count
@@ -479,6 +503,81 @@ class _FusedFocusedLoss(torch.autograd.Function):
         if grad_source is not None:
             g_source = (grad_source * grad_out).view(shape).sum_to_size(source_shape)
         return g_pred, g_target, g_source, None, None
+
+
+def _grad_with_graph(
+    spec: _KernelSpec,
+    needs_input_grad: tuple[bool, ...],
+    grad_out: Tensor,
+    pred: Tensor,
+    target: Tensor,
+    source: Tensor | None,
+    mask: Tensor | None,
+) -> tuple[Tensor | None, ...]:
+    """The backward of :class:`_FusedFocusedLoss` as a differentiable function of its inputs
+    and ``grad_out``: autograd through :func:`_differentiable_loss`, recomputed from the saved
+    inputs, which keep their own graph."""
+    wanted = [
+        (i, tensor) for i, tensor in enumerate((pred, target, source))
+        if needs_input_grad[i] and tensor is not None
+    ]
+    with torch.autocast(device_type=pred.device.type, enabled=False):
+        loss = _differentiable_loss(spec, pred, target, source, mask)
+    # allow_unused: a user's map and prior may ignore the confidence; None is a zero gradient.
+    grads = torch.autograd.grad(
+        loss, [tensor for _, tensor in wanted], grad_out, create_graph=True, allow_unused=True
+    )
+    result: list[Tensor | None] = [None] * 5
+    for (i, _), grad in zip(wanted, grads, strict=True):
+        result[i] = grad
+    return tuple(result)
+
+
+def _differentiable_loss(
+    spec: _KernelSpec, pred: Tensor, target: Tensor, source: Tensor | None, mask: Tensor | None
+) -> Tensor:
+    """The fused loss's value as a plain composition of differentiable torch ops.
+
+    It is the formula of record for the generic kernel (the variance map's ``__call__`` and
+    ``log_b``, the prior's ``neg_log_prob``), used for the closed-form configuration too, with the
+    same sanitising, weights and reduction; a backward in grad mode differentiates it.
+    """
+    pred, target = pred.to(spec.dtype), target.to(spec.dtype)
+    valid = target.abs() < math.inf  # False for NaN and +-inf
+    if mask is None:
+        weight = valid.to(spec.dtype)
+    else:
+        weight = torch.where(valid, mask.to(spec.dtype), 0.0)
+    # Sanitised before any arithmetic, so that no NaN reaches a zero-weight element's gradients.
+    diff = pred - torch.where(valid, target, 0.0)
+    if source is None:  # masked_l1_loss
+        loss = diff.abs()
+    else:
+        source = source.to(spec.dtype)
+        if spec.from_logits:
+            logit = source
+            confidence = torch.sigmoid(logit)
+            prior_term = spec.prior.neg_log_prob(confidence, logits=logit)
+        else:
+            confidence = source
+            eps = torch.finfo(spec.dtype).eps
+            clamped = source.clamp(eps, 1.0 - eps)  # as in the kernels: finite at c = 0 and 1
+            prior_term = spec.prior.neg_log_prob(clamped)
+            logit = torch.logit(clamped)
+        b = spec.variance(confidence)
+        data = diff.square() / (2.0 * b.square()) if spec.kind == _L2 else diff.abs() / b
+        loss = data + spec.variance.log_b(confidence) + prior_term
+        if spec.logit_penalty != 0.0:
+            loss = loss + (0.5 * spec.logit_penalty) * logit.square()
+    loss = (loss + spec.constant) * weight
+    if spec.reduction == "none":
+        return loss
+    total = loss.sum()
+    if spec.reduction == "sum":
+        return total
+    count = weight.sum()
+    # An empty mask gives 0 / 1 = 0 instead of 0 / 0, as in the fused kernel.
+    return total / torch.where(count > 0, count, torch.ones_like(count))
 
 
 # Chunk kernels. Each returns the unweighted per-element loss (without ``spec.constant``) and the

@@ -222,12 +222,7 @@ def test_masked_l1_gradcheck():
     )
 
 
-def test_double_backward_is_refused():
-    pred, target, logits, _ = _inputs()
-    loss = FF.focused_l1_loss(pred, target, logits=logits)
-    (g,) = torch.autograd.grad(loss, pred, create_graph=True)
-    with pytest.raises(RuntimeError):
-        torch.autograd.grad(g.sum(), pred)
+# Double backward (create_graph=True) is tested in test_double_backward.py.
 
 
 # --- limits --------------------------------------------------------------------------------
