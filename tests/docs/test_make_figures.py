@@ -1,6 +1,7 @@
 """The documentation's figure script runs and draws the curves it claims to draw."""
 
 import importlib.util
+import json
 from pathlib import Path
 
 import pytest
@@ -15,13 +16,21 @@ def load_script():
     return module
 
 
-def test_main_writes_pngs(tmp_path):
+def test_main_writes_pngs_and_the_study_tables(tmp_path):
     paths = load_script().main(tmp_path / "figures")
-    assert [p.name for p in paths] == ["loss_vs_confidence.png", "optimal_confidence.png"]
-    for path in paths:
+    assert [p.name for p in paths] == ["loss_vs_confidence.png", "optimal_confidence.png",
+                                       "study_default.png", "study_default.rst"]
+    for path in paths[:3]:
         data = path.read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n"
         assert len(data) > 10_000  # curves drawn, not an empty canvas
+    tables = paths[3].read_text()
+    # every verdict of the committed study appears in the page's tables
+    study = json.loads((load_script().RESULTS / "cpu-study.json").read_text())
+    for protocol in study["summary"]["verdicts"]["focused_improves_epe"].values():
+        for verdict in protocol.values():
+            assert f"**{verdict}**" in tables
+    assert "focused γ=1, λ=0" in tables
 
 
 @pytest.mark.parametrize("gamma", [0.0, 1.0])

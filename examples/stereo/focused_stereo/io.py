@@ -1,4 +1,4 @@
-"""Readers and writers for the file formats of the stereo benchmarks.
+r"""Readers and writers for the file formats of the stereo benchmarks.
 
 Every reader returns tensors in the layout of :class:`~focused_stereo.datasets.StereoSample`
 (channels first, float32) and raises :class:`ValueError` naming the file and the problem when a
