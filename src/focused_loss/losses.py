@@ -144,7 +144,7 @@ class FocusedL2(_FocusedBase):
     Example:
         >>> import torch
         >>> from focused_loss import FocusedL2
-        >>> loss_fn = FocusedL2(prior="uniform", reduction="none")
+        >>> loss_fn = FocusedL2(prior="uniform", reduction="none", logit_penalty=0.0)
         >>> loss_fn(torch.zeros(2), torch.tensor([1.0, 3.0]), torch.ones(2))
         tensor([0.5000, 4.5000])
     """
