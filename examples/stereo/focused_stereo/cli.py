@@ -1,24 +1,30 @@
 """The ``focused-stereo`` command: train, evaluate, predict, demo, reproduce, study.
 
-Every subcommand has ``--help``. Errors caused by the input (a missing or damaged checkpoint,
-an unknown config key or preset, a dataset folder without the expected layout...) print one line,
-``focused-stereo <command>: error: <what and where>``, and exit with code 2; files written before
-(checkpoints, logs, reports) are left as they were.
+Every subcommand has ``--help``. Errors caused by the input (a bad argument, a missing or damaged
+checkpoint, an unknown config key or preset, a dataset folder without the expected layout, a path
+that cannot be written...) print one line, ``focused-stereo <command>: error: <what and where>``,
+and exit with code 2; files written before (checkpoints, logs, reports) are left as they were.
+Ctrl-C prints ``focused-stereo <command>: interrupted`` and exits with code 130.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from importlib import metadata
 from pathlib import Path
+from typing import NoReturn, TypeVar
 
 import torch
 
+from focused_stereo.distributed import resolve_device
 from focused_stereo.errors import UserError
 
 __all__ = ["build_parser", "main"]
+
+_Number = TypeVar("_Number", int, float)
 
 
 def _one_line(error: BaseException) -> str:
@@ -26,8 +32,75 @@ def _one_line(error: BaseException) -> str:
     return " ".join(part.strip() for part in str(error).splitlines() if part.strip())
 
 
+def _interrupted(error: BaseException) -> bool:
+    """Ctrl-C, or an error raised while handling it: torch.save, interrupted, raises
+    ``RuntimeError: [enforce fail at inline_container.cc]`` with the interrupt as its context."""
+    pending, seen = [error], set()
+    while pending:
+        current = pending.pop()
+        if isinstance(current, KeyboardInterrupt):
+            return True
+        seen.add(id(current))
+        pending += [e for e in (current.__cause__, current.__context__)
+                    if e is not None and id(e) not in seen]
+    return False
+
+
 def _progress(args: argparse.Namespace) -> bool:
     return not args.no_progress
+
+
+# -- argument types: a bad value is an argparse error, reported on one line by _Parser -------------
+class _ArgumentError(Exception):
+    """What argparse would print above its usage before exiting; main() reports it."""
+
+    def __init__(self, prog: str, message: str) -> None:
+        super().__init__(message)
+        self.prog = prog
+
+
+class _Parser(argparse.ArgumentParser):
+    """Raises its errors instead of printing the usage and exiting, so that a bad argument is
+    reported as any other bad input (one line, exit code 2), also when main() runs in-process."""
+
+    def error(self, message: str) -> NoReturn:
+        raise _ArgumentError(self.prog, message)
+
+
+def _ranged(kind: Callable[[str], _Number], requirement: str,
+            accept: Callable[[_Number], bool]) -> Callable[[str], _Number]:
+    """An argparse type: ``kind(text)``, refused unless ``accept`` holds for it."""
+
+    def parse(text: str) -> _Number:
+        try:
+            value = kind(text)
+        except ValueError:
+            value = None
+        if value is None or not accept(value):
+            raise argparse.ArgumentTypeError(f"must be {requirement}, got {text!r}")
+        return value
+
+    return parse
+
+
+_positive_int = _ranged(int, "an integer >= 1", lambda n: n >= 1)
+_non_negative_int = _ranged(int, "an integer >= 0", lambda n: n >= 0)
+_positive_float = _ranged(float, "a finite number > 0", lambda x: math.isfinite(x) and x > 0)
+_non_negative_float = _ranged(float, "a finite number >= 0",
+                              lambda x: math.isfinite(x) and x >= 0)
+_fraction = _ranged(float, "a number in [0, 1]", lambda x: 0 <= x <= 1)
+
+
+def _folder(text: str) -> Path:
+    """An output folder: the path, or its nearest existing parent if it does not exist yet, must
+    be a folder."""
+    path = Path(text)
+    existing = next((p for p in (path, *path.parents) if p.exists()), None)
+    if existing is not None and not existing.is_dir():
+        what = "it" if existing == path else str(existing)
+        raise argparse.ArgumentTypeError(f"{text}: the output must be a folder, but {what} is a "
+                                         "file")
+    return path
 
 
 # -- train -----------------------------------------------------------------------------------
@@ -82,7 +155,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         resolution = None
     else:
         resolution = parse_resolution(args.resolution)
-    ctx = init_distributed(args.device)
+    ctx = init_distributed(args.device, what="--device")
     try:
         metrics = evaluate(
             models, dataset, dataset_name=args.dataset, resolution=resolution,
@@ -102,11 +175,11 @@ def _evaluate(args: argparse.Namespace) -> int:
 # -- predict ---------------------------------------------------------------------------------
 def _predict(args: argparse.Namespace) -> int:
     from focused_stereo.checkpoint import load_model
-    from focused_stereo.distributed import resolve_device
     from focused_stereo.predict import parse_resolution, predict_files
 
-    device = resolve_device(args.device)
-    model, _ = load_model(args.checkpoint, map_location=device)
+    device = resolve_device(args.device, what="--device")
+    # Loaded on the CPU, then moved: torch.load reports any failure as an unreadable checkpoint.
+    model = load_model(args.checkpoint)[0].to(device)
     resolution = parse_resolution(args.resolution) if args.resolution else None
     files = predict_files(model, Path(args.left), Path(args.right), Path(args.out),
                           resolution=resolution, device=device)
@@ -171,7 +244,7 @@ def _common(parser: argparse.ArgumentParser, *, device: bool = True,
         parser.add_argument("--device", default="auto",
                             help="auto (CUDA when available), cpu, cuda or cuda:N (default: auto)")
     default = "PyTorch's choice" if threads is None else str(threads)
-    parser.add_argument("--threads", type=int, default=threads, metavar="N",
+    parser.add_argument("--threads", type=_positive_int, default=threads, metavar="N",
                         help=f"CPU threads of PyTorch's operators (default: {default}); the small "
                              "networks of the CPU runs gain little from more, and lose a lot when "
                              "other processes compete for the cores")
@@ -192,7 +265,7 @@ def _version() -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="focused-stereo",
         description="Stereo matching with confidence inference: DispFullNet trained with the "
                     "focused loss. Start with `focused-stereo demo --quick`.",
@@ -209,7 +282,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "or the path of a YAML config")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set loss.gamma=0 (repeatable)")
-    p.add_argument("--run-dir", metavar="DIR", help="run folder (default: runs/<config name>)")
+    p.add_argument("--run-dir", type=_folder, metavar="DIR",
+                   help="run folder (default: runs/<config name>)")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --run-dir from its last checkpoint")
     _common(p, device=False)
@@ -233,22 +307,23 @@ def build_parser() -> argparse.ArgumentParser:
                         "or 'native'. Default: the paper's (flyingthings3d 576x960, "
                         "middlebury2014 640x960, kitti2015 375x1280), native for flying-shapes. "
                         "Metrics are computed at the ground truth's resolution.")
-    p.add_argument("--roc-threshold", type=float, default=1.0, metavar="PX",
+    p.add_argument("--roc-threshold", type=_positive_float, default=1.0, metavar="PX",
                    help="theta of the confidence ROC: a pixel is wrong if its error exceeds it "
                         "(default 1, the paper's; 3 is common on KITTI)")
     p.add_argument("--ensemble-with", metavar="BASELINE_CKPT",
                    help="add the confidence-guided ensemble of each confidence model with this "
                         "baseline")
-    p.add_argument("--ensemble-fraction", type=float, default=0.15, metavar="F",
+    p.add_argument("--ensemble-fraction", type=_fraction, default=0.15, metavar="F",
                    help="share of least-confident pixels per image the baseline replaces "
                         "(default 0.15, the paper's)")
     p.add_argument("--lrc", action="store_true",
                    help="add each model with left-right-consistency confidence (classical "
                         "comparison; two extra passes per image)")
-    p.add_argument("--limit", type=int, metavar="N", help="evaluate only the first N pairs")
-    p.add_argument("--panels", type=int, default=4, metavar="N",
+    p.add_argument("--limit", type=_positive_int, metavar="N",
+                   help="evaluate only the first N pairs")
+    p.add_argument("--panels", type=_non_negative_int, default=4, metavar="N",
                    help="visual panels of the first N pairs (default 4)")
-    p.add_argument("--out", default="runs/eval", metavar="DIR",
+    p.add_argument("--out", type=_folder, default="runs/eval", metavar="DIR",
                    help="output folder (default runs/eval)")
     _common(p)
     p.set_defaults(func=_evaluate)
@@ -261,7 +336,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", required=True, metavar="CKPT")
     p.add_argument("left", metavar="LEFT", help="left image file")
     p.add_argument("right", metavar="RIGHT", help="right image file")
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--out", type=_folder, required=True, metavar="DIR", help="output folder")
     p.add_argument("--resolution", metavar="HxW",
                    help="run the network at HEIGHTxWIDTH (default: the images' size)")
     _common(p)
@@ -274,15 +349,15 @@ def build_parser() -> argparse.ArgumentParser:
                     "gamma = 1 (as the paper fine-tunes DispFullNet), evaluate the three on "
                     "held-out scenes and write report.md (table, ROC plot, panels) and "
                     "metrics.json. About 12 minutes on 2 cores; --quick under 2.")
-    p.add_argument("--out", default="runs/demo", metavar="DIR",
+    p.add_argument("--out", type=_folder, default="runs/demo", metavar="DIR",
                    help="output folder (default runs/demo)")
     p.add_argument("--quick", action="store_true",
                    help="a smaller budget (under 2 minutes; shows the pipeline, the models "
                         "stay far from converged)")
-    p.add_argument("--iterations", type=int, metavar="N",
+    p.add_argument("--iterations", type=_positive_int, metavar="N",
                    help="steps of the baseline pretraining and of each model's fine-tuning "
                         "instead of the budget's (small values are for smoke tests)")
-    p.add_argument("--test-images", type=int, metavar="N",
+    p.add_argument("--test-images", type=_positive_int, metavar="N",
                    help="held-out scenes to evaluate instead of the budget's")
     _common(p, threads=1)
     p.set_defaults(func=_demo)
@@ -295,13 +370,14 @@ def build_parser() -> argparse.ArgumentParser:
                     "--preset cpu runs the same grid on FlyingShapes on a CPU.")
     p.add_argument("--preset", required=True, choices=("paper", "cpu"))
     p.add_argument("--root", metavar="DIR", help="FlyingThings3D folder (--preset paper)")
-    p.add_argument("--out", metavar="DIR", help="output folder (default runs/reproduce-PRESET)")
-    p.add_argument("--gamma", type=float, action="append", metavar="G",
+    p.add_argument("--out", type=_folder, metavar="DIR",
+                   help="output folder (default runs/reproduce-PRESET)")
+    p.add_argument("--gamma", type=_non_negative_float, action="append", metavar="G",
                    help="gamma of the grid (repeatable; default 0 0.5 1 2 5)")
-    p.add_argument("--iterations", type=int, metavar="N",
+    p.add_argument("--iterations", type=_positive_int, metavar="N",
                    help="training steps per model instead of the preset's (cpu: also those of "
                         "the baseline pretraining)")
-    p.add_argument("--test-images", type=int, metavar="N",
+    p.add_argument("--test-images", type=_positive_int, metavar="N",
                    help="test pairs to evaluate (default: the cpu budget's 32 scenes; all of "
                         "the FlyingThings3D test split for paper)")
     _common(p)
@@ -316,19 +392,20 @@ def build_parser() -> argparse.ArgumentParser:
                     "pretrained model) and the fair one (against the equally fine-tuned "
                     "baseline). An interrupted study continues where it stopped.")
     p.add_argument("--budget", default="default", help="CPU budget: default or quick")
-    p.add_argument("--seeds", type=int, default=3, metavar="N", help="seeds 0..N-1 (default 3)")
-    p.add_argument("--jobs", type=int, default=2, metavar="N",
+    p.add_argument("--seeds", type=_positive_int, default=3, metavar="N",
+                   help="seeds 0..N-1 (default 3)")
+    p.add_argument("--jobs", type=_positive_int, default=2, metavar="N",
                    help="runs side by side, one thread each (default 2)")
-    p.add_argument("--gamma", type=float, action="append", metavar="G",
+    p.add_argument("--gamma", type=_non_negative_float, action="append", metavar="G",
                    help="gamma of the focused models (repeatable; default 0 0.5 1 2)")
-    p.add_argument("--out", default="runs/study", metavar="DIR",
+    p.add_argument("--out", type=_folder, default="runs/study", metavar="DIR",
                    help="run folders (default runs/study)")
     p.add_argument("--json", metavar="FILE", help="the study's JSON (default OUT/study.json)")
-    p.add_argument("--iterations", type=int, metavar="N",
+    p.add_argument("--iterations", type=_positive_int, metavar="N",
                    help="fine-tuning steps instead of the budget's (smoke tests)")
-    p.add_argument("--pretrain-iterations", type=int, metavar="N",
+    p.add_argument("--pretrain-iterations", type=_positive_int, metavar="N",
                    help="pretraining steps instead of the budget's (smoke tests)")
-    p.add_argument("--test-images", type=int, metavar="N",
+    p.add_argument("--test-images", type=_positive_int, metavar="N",
                    help="held-out scenes instead of the budget's")
     _common(p, device=False, threads=1)
     p.set_defaults(func=_study)
@@ -336,21 +413,31 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Runs the command line; returns the exit code (2 for bad input)."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    """Runs the command line; returns the exit code (2 for bad input, 130 when interrupted)."""
+    try:
+        args, unknown = build_parser().parse_known_args(argv)
+        if unknown:  # argparse would name the top-level parser, not the command
+            raise _ArgumentError(f"focused-stereo {args.command}",
+                                 f"unrecognized arguments: {' '.join(unknown)}")
+    except _ArgumentError as error:
+        print(f"{error.prog}: error: {_one_line(error)}", file=sys.stderr)
+        return 2
+    command = f"focused-stereo {args.command}"
     threads = torch.get_num_threads()
     if args.threads is not None:
-        if args.threads < 1:
-            parser.error(f"--threads must be >= 1, got {args.threads}")
         torch.set_num_threads(args.threads)
     try:
+        if getattr(args, "device", None) is not None:
+            # Before any work, and naming the option rather than the train.device it may become.
+            resolve_device(args.device, what="--device")
         return args.func(args)
-    except (UserError, FileNotFoundError) as error:
-        print(f"focused-stereo {args.command}: error: {_one_line(error)}", file=sys.stderr)
+    except (KeyboardInterrupt, Exception) as error:
+        if _interrupted(error):
+            print(f"{command}: interrupted", file=sys.stderr)
+            return 130
+        if not isinstance(error, (UserError, OSError)):
+            raise  # a bug: its traceback is what to report
+        print(f"{command}: error: {_one_line(error)}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"focused-stereo {args.command}: interrupted", file=sys.stderr)
-        return 130
     finally:
         torch.set_num_threads(threads)  # main() may be called in-process (tests, notebooks)

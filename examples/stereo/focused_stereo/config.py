@@ -27,6 +27,7 @@ import yaml
 
 from focused_loss import BetaPrior, FocusedL1, LinearVariance, PowerPrior
 from focused_loss.functional import DEFAULT_LOGIT_PENALTY
+from focused_stereo.distributed import is_device_name
 from focused_stereo.errors import ConfigError
 
 __all__ = [
@@ -218,6 +219,10 @@ class TrainConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     train: RunConfig = field(default_factory=RunConfig)
 
+
+# torch.Generator.manual_seed takes at most 64 bits; the data order seeds one with seed + epoch,
+# so the signed half leaves room for the epoch.
+_MAX_SEED = 2**63 - 1
 
 _TRUE = {"true", "yes", "on", "1"}
 _FALSE = {"false", "no", "off", "0"}
@@ -517,16 +522,17 @@ def _validate(cfg: TrainConfig) -> None:
         math.isfinite(optim.gamma) and optim.gamma > 0, "optim.gamma", "finite and > 0", optim.gamma
     )
     _check(
-        optim.milestones == sorted(set(optim.milestones)),
+        optim.milestones == sorted(set(optim.milestones)) and min(optim.milestones, default=0) >= 0,
         "optim.milestones",
-        "increasing",
+        "increasing steps >= 0",
         optim.milestones,
     )
     _check(run.batch_size > 0, "train.batch_size", "> 0", run.batch_size)
     _check(run.val_batch_size > 0, "train.val_batch_size", "> 0", run.val_batch_size)
     _check(run.iterations >= 0, "train.iterations", ">= 0", run.iterations)
+    _check(0 <= run.seed <= _MAX_SEED, "train.seed", "in [0, 2**63 - 1]", run.seed)
     _check(
-        run.device in ("auto", "cpu", "cuda") or run.device.startswith("cuda:"),
+        is_device_name(run.device),
         "train.device",
         "'auto', 'cpu', 'cuda' or 'cuda:N'",
         run.device,

@@ -9,13 +9,14 @@ the training loop has one code path.
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass
 from typing import Any
 
 import torch
 import torch.distributed as dist
 
-from focused_stereo.errors import ConfigError
+from focused_stereo.errors import DeviceError
 
 __all__ = [
     "DistContext",
@@ -23,6 +24,7 @@ __all__ = [
     "all_reduce_sum",
     "barrier",
     "init_distributed",
+    "is_device_name",
     "resolve_device",
     "shutdown_distributed",
 ]
@@ -48,13 +50,38 @@ class DistContext:
         return self.world_size > 1
 
 
-def resolve_device(name: str, local_rank: int = 0) -> torch.device:
-    """``"auto"``: CUDA when available; ``"cuda"`` under torchrun: the process's local GPU."""
+_DEVICE_NAME = re.compile(r"auto|cpu|cuda(:[0-9]+)?")
+
+
+def is_device_name(name: str) -> bool:
+    """Whether ``name`` is ``auto``, ``cpu``, ``cuda`` or ``cuda:N``, the devices of this project
+    (config ``train.device`` and every ``--device``)."""
+    return _DEVICE_NAME.fullmatch(name) is not None
+
+
+def resolve_device(name: str, local_rank: int = 0, *, what: str = "device") -> torch.device:
+    """``"auto"``: CUDA when available; ``"cuda"`` under torchrun: the process's local GPU.
+
+    Raises:
+        DeviceError: an unknown name, or a CUDA device this machine lacks; the message names
+            ``what`` (e.g. ``"--device"``, ``"train.device"``) and the device.
+    """
+    if not is_device_name(name):
+        raise DeviceError(f"{what}: unknown device '{name}'; use auto, cpu, cuda or cuda:N")
     if name == "auto":
         name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda":
-        return torch.device("cuda", local_rank)
-    return torch.device(name)
+    if name == "cpu":
+        return torch.device("cpu")
+    # Checked here, not left to torch: loading onto a missing GPU fails in torch.load, whose
+    # errors read as a damaged checkpoint.
+    if not torch.cuda.is_available():
+        raise DeviceError(f"{what} is '{name}' but no CUDA device is available")
+    device = torch.device("cuda", local_rank) if name == "cuda" else torch.device(name)
+    count = torch.cuda.device_count()
+    if device.index >= count:
+        raise DeviceError(f"{what} is '{name}' but {device} does not exist (this machine has "
+                          f"{count} CUDA device{'s' if count != 1 else ''})")
+    return device
 
 
 def _env_int(name: str, default: int) -> int:
@@ -62,21 +89,20 @@ def _env_int(name: str, default: int) -> int:
     return default if value is None else int(value)
 
 
-def init_distributed(device: str) -> DistContext:
+def init_distributed(device: str, *, what: str = "device") -> DistContext:
     """Join the process group described by the torchrun environment (or run alone).
 
     Args:
         device: the configured device (``"auto"``, ``"cpu"``, ``"cuda"``, ``"cuda:N"``).
+        what: where ``device`` comes from, for error messages (``"train.device"``...).
 
     Raises:
-        ConfigError: a CUDA device on a machine without one.
+        DeviceError: an unknown device, or a CUDA device this machine lacks.
     """
     world_size = _env_int("WORLD_SIZE", 1)
     rank = _env_int("RANK", 0)
     local_rank = _env_int("LOCAL_RANK", 0)
-    resolved = resolve_device(device, local_rank)
-    if resolved.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"train.device is '{device}' but this machine has no usable CUDA GPU")
+    resolved = resolve_device(device, local_rank, what=what)
     owns_group = world_size > 1 and not dist.is_initialized()
     if owns_group:
         if resolved.type == "cuda":

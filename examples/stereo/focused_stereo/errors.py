@@ -1,5 +1,6 @@
 """Errors caused by the user's input, reported by the command line as one line with exit code 2.
 
+The command line also reports an ``OSError`` (a path that cannot be read or written) that way.
 Anything else that escapes (a ``RuntimeError`` deep in PyTorch, say) is a bug and keeps its
 traceback. Each message names what was wrong and where (the key, the file, the step).
 """
@@ -21,5 +22,10 @@ class DatasetError(UserError):
     """A dataset that cannot be built from the given configuration (e.g. no root given)."""
 
 
+class DeviceError(UserError):
+    """A device name that is not ``auto``, ``cpu``, ``cuda`` or ``cuda:N``, or a CUDA device that
+    this machine does not have."""
+
+
 class TrainingError(UserError):
-    """Training cannot continue (e.g. a non-finite loss); the last good checkpoint is kept."""
+    """Training cannot continue (e.g. a non-finite loss); checkpoints already written are kept."""

@@ -20,6 +20,7 @@ states are merged, so every rank returns the metrics of the whole test set (rank
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import tempfile
@@ -269,6 +270,7 @@ def evaluate(
         ``None`` for rows without confidence.
 
     Raises:
+        ConfigError: no model, or an argument out of its range (before any evaluation).
         CheckpointError: a missing, corrupt or mismatched checkpoint (before any evaluation).
         DatasetError: a test pair that cannot be read (nothing in ``out_dir`` is replaced).
     """
@@ -276,6 +278,12 @@ def evaluate(
         raise ConfigError("evaluate needs at least one checkpoint")
     if not 0.0 <= ensemble_fraction <= 1.0:
         raise ConfigError(f"ensemble fraction must lie in [0, 1], got {ensemble_fraction}")
+    if not (math.isfinite(threshold) and threshold > 0):
+        raise ConfigError(f"ROC threshold must be a finite number of pixels > 0, got {threshold}")
+    if limit is not None and limit < 1:
+        raise ConfigError(f"limit must be >= 1 pair, got {limit}")
+    if num_panels < 0:
+        raise ConfigError(f"number of panels must be >= 0, got {num_panels}")
     ctx = _context()
     device = resolve_device(str(device), ctx.local_rank)
     loaded = _load_models(models, device)

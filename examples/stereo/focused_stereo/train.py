@@ -13,7 +13,9 @@ of the permutation of epoch ``e`` (``DistributedSampler`` with ``seed=train.seed
 takes every ``W``-th of them), and each sample is augmented with a generator of
 ``(seed, index, e)``. Step ``t`` is therefore batch ``t mod E`` of epoch ``t // E``
 (``E`` = batches per epoch) whatever the process history, so a resumed run trains on exactly the
-batches an uninterrupted one would; on CPU its weights are bit-identical.
+batches an uninterrupted one would; on CPU its weights are bit-identical. The data loaders draw
+nothing from the global generators (saved in checkpoints for code that uses them, such as a
+custom transform), so those continue as in an uninterrupted run too.
 
 Distributed (``torchrun --nproc_per_node=W``): the global batch is ``train.batch_size * W``. Each
 process computes every scale's loss as a *sum* over its pixels, divided by the number of valid
@@ -178,8 +180,16 @@ def _epoch_indices(
 
 
 def _loader(
-    dataset: Dataset, indices: list[int], batch_size: int, cfg: TrainConfig, ctx: DistContext
+    dataset: Dataset,
+    indices: list[int],
+    batch_size: int,
+    cfg: TrainConfig,
+    ctx: DistContext,
+    seed: int,
 ) -> DataLoader:
+    # Without a generator of its own, every iterator draws its workers' base seed from the global
+    # RNG, which checkpoints save: a resumed run, which starts its iterators at other steps than
+    # an uninterrupted one, would continue with another global RNG state.
     return DataLoader(
         dataset,
         batch_size=batch_size,
@@ -187,6 +197,7 @@ def _loader(
         num_workers=cfg.train.workers,
         pin_memory=ctx.device.type == "cuda",
         drop_last=False,
+        generator=torch.Generator().manual_seed(seed),
     )
 
 
@@ -307,13 +318,27 @@ class _Trainer:
             raise CheckpointError(
                 f"{self.last}: cannot resume with another configuration ({'; '.join(differences)})"
             )
+        step = state["step"]
+        if isinstance(step, bool) or not isinstance(step, int) or step < 0:
+            raise CheckpointError(
+                f"{self.last}: checkpoint step must be an integer >= 0, got {step!r}"
+            )
         load_state_into(self.model, state["model"], self.last)
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.scheduler.load_state_dict(state["scheduler"])
-        if state["scaler"] is not None:
-            self.scaler.load_state_dict(state["scaler"])
-        restore_rng(state["rng"])
-        self.step = int(state["step"])
+        try:
+            self.optimizer.load_state_dict(state["optimizer"])
+            self.scheduler.load_state_dict(state["scheduler"])
+            if state["scaler"] is not None:
+                self.scaler.load_state_dict(state["scaler"])
+            restore_rng(state["rng"])
+        except (KeyError, TypeError, ValueError, RuntimeError) as error:
+            # A checksummed file written by other code: its parts do not fit this run's objects.
+            reason = str(error).splitlines()[0] if str(error) else type(error).__name__
+            if isinstance(error, KeyError):
+                reason = f"no {reason}"
+            raise CheckpointError(
+                f"{self.last}: cannot restore the training state ({reason[:200]})"
+            ) from None
+        self.step = step
         self.metrics = dict(state.get("metrics", {}))
         if self.ctx.is_main:
             save_config(cfg, self.run_dir / "config.yaml")
@@ -351,8 +376,8 @@ class _Trainer:
         global_loss = float(all_reduce_sum(loss.detach(), ctx)) / world
         if not math.isfinite(global_loss):
             raise TrainingError(
-                f"non-finite loss ({global_loss}) at step {self.step + 1}; training stopped, the "
-                f"last good checkpoint {self.last} is kept"
+                f"non-finite loss ({global_loss}) at step {self.step + 1}; training stopped, "
+                + self._kept()
             )
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(loss).backward()
@@ -371,6 +396,13 @@ class _Trainer:
         return global_loss, epe_terms
 
     # -- checkpoints -----------------------------------------------------------------------------
+    def _kept(self) -> str:
+        """What a failed run leaves to resume from, for its error message (a new run refuses a
+        folder with a checkpoint, so one that exists is this run's)."""
+        if not self.last.exists():
+            return "no checkpoint had been written yet"
+        return f"the last good checkpoint {self.last} is kept"
+
     def _module(self) -> nn.Module:
         model = self.model
         return model.module if isinstance(model, DistributedDataParallel) else model
@@ -380,8 +412,7 @@ class _Trainer:
         finite = torch.stack([torch.isfinite(p).all() for p in self._module().parameters()])
         if not bool(finite.all()):
             raise TrainingError(
-                f"non-finite weights after step {self.step}; training stopped, the last good "
-                f"checkpoint {self.last} is kept"
+                f"non-finite weights after step {self.step}; training stopped, " + self._kept()
             )
         if not self.ctx.is_main:
             return
@@ -422,7 +453,7 @@ class _Trainer:
         indices = list(range(ctx.rank, len(self.val_set), ctx.world_size))
         disparity = DisparityEvaluator()
         confidence = ConfidenceEvaluator(threshold=1.0) if self.confidence else None
-        for batch in _loader(self.val_set, indices, run.val_batch_size, self.cfg, ctx):
+        for batch in _loader(self.val_set, indices, run.val_batch_size, self.cfg, ctx, run.seed):
             left, right, target, valid = _inputs(batch, ctx, run.channels_last)
             with self._autocast():
                 prediction = module(left, right)
@@ -477,7 +508,12 @@ class _Trainer:
                     self.train_set, epoch, ctx, run.batch_size, self.batches_per_epoch, run.seed
                 )
                 batches = _loader(
-                    self.train_set, indices[skip * run.batch_size :], run.batch_size, cfg, ctx
+                    self.train_set,
+                    indices[skip * run.batch_size :],
+                    run.batch_size,
+                    cfg,
+                    ctx,
+                    run.seed + epoch,
                 )
                 for batch in batches:
                     loss, epe_terms = self._train_step(batch)
@@ -575,8 +611,9 @@ def train(
 
     Raises:
         ConfigError: unknown names or impossible values in ``cfg``.
+        DeviceError: ``train.device`` is a CUDA device this machine lacks.
         CheckpointError: nothing to resume, a damaged checkpoint, or another configuration.
-        TrainingError: a non-finite loss (naming the step; the last checkpoint stays intact).
+        TrainingError: a non-finite loss (naming the step; checkpoints written stay intact).
         UserError: ``run_dir`` already holds a run and ``resume`` is False.
 
     Under ``torchrun`` every process calls ``train`` with the same arguments; on several machines
@@ -584,7 +621,7 @@ def train(
     from, rank 0 writes).
     """
     run_dir = Path(run_dir)
-    ctx = init_distributed(cfg.train.device)
+    ctx = init_distributed(cfg.train.device, what="train.device")
     trainer = None
     try:
         trainer = _Trainer(cfg, run_dir, ctx, progress)

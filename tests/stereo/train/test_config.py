@@ -78,6 +78,11 @@ def test_overrides_are_coerced_to_the_field_types():
         ("loss.gamma=.inf", "config key loss.gamma: PowerPrior: gamma must be finite"),
         ("loss.logit_penalty=-1", "config key loss.logit_penalty: FocusedL1 needs logit_penalty"),
         ("train.device=tpu", "config key 'train.device' must be"),
+        ("train.device=cuda:x", "config key 'train.device' must be"),
+        ("train.seed=1234567890123456789012345", "config key 'train.seed' must be in [0, 2**63"),
+        ("train.seed=-1", "config key 'train.seed' must be in [0, 2**63 - 1], got -1"),
+        ("optim.milestones=[-5]", "config key 'optim.milestones' must be increasing steps >= 0"),
+        ("optim.milestones=[10, 5]", "config key 'optim.milestones' must be increasing"),
         ("loss", "not of the form section.key=value"),
         ("loss=1", "config key 'loss' is a section"),
         ("loss.gamma.x=1", "is a value, not a section"),
@@ -89,6 +94,10 @@ def test_bad_overrides_name_the_key(override, fragment):
     assert fragment in str(info.value)
     assert "\n" not in str(info.value)
     assert isinstance(info.value, UserError)
+
+
+def test_largest_seed_is_accepted():
+    assert load_config("cpu-small", overrides=[f"train.seed={2**63 - 1}"]).train.seed == 2**63 - 1
 
 
 def test_unknown_preset_lists_the_available_ones():

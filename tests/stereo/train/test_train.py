@@ -11,7 +11,7 @@ import torch
 from focused_stereo.build import build_loss
 from focused_stereo.checkpoint import load_model, read_checkpoint
 from focused_stereo.config import load_config, save_config
-from focused_stereo.errors import CheckpointError, ConfigError, TrainingError, UserError
+from focused_stereo.errors import CheckpointError, DeviceError, TrainingError, UserError
 from focused_stereo.models import Prediction
 from focused_stereo.train import rank_weights, train, weights_at
 
@@ -70,6 +70,17 @@ def test_resume_in_process_gives_the_same_weights(straight_run, tiny_config, tmp
     assert steps == [1, 2, 2, 2, 3, 4, 4]  # train 1-2, val 2, resume 2, train 3-4, val 4
 
 
+def test_resume_leaves_the_global_rng_as_an_uninterrupted_run(tiny_config, tmp_path):
+    """Checkpoints save the global generators; nothing in training draws from them (the data
+    loaders have generators of their own), so a resumed run ends where a straight one does."""
+    cfg = tiny_config("data.length=6")
+    train(cfg, tmp_path / "straight", progress=False)
+    straight = torch.get_rng_state()
+    train(tiny_config("data.length=6", "train.iterations=2"), tmp_path / "resumed", progress=False)
+    train(cfg, tmp_path / "resumed", resume=True, progress=False)
+    assert torch.equal(torch.get_rng_state(), straight)
+
+
 KILL_AFTER_CHECKPOINT = """
 import os, signal, sys
 import focused_stereo.train as training
@@ -124,7 +135,10 @@ def test_non_finite_loss_stops_with_the_step_and_keeps_the_last_checkpoint(tiny_
     cfg = tiny_config("optim.gamma=1e30", "train.iterations=8", "train.keep_checkpoints=0")
     with pytest.raises(TrainingError, match=r"non-finite (loss|weights).* step \d+") as info:
         train(cfg, tmp_path, progress=False)
-    assert "\n" not in str(info.value) and "last.pt" in str(info.value)
+    assert "\n" not in str(info.value)
+    assert f"the last good checkpoint {tmp_path / 'checkpoints' / 'last.pt'} is kept" in str(
+        info.value
+    )
     state = read_checkpoint(tmp_path / "checkpoints" / "last.pt")
     assert state["step"] == 2
     assert all(torch.isfinite(v).all() for v in state["model"].values())
@@ -232,9 +246,9 @@ def test_channels_last_and_progress_bar_and_amp_request_on_cpu(
         torch.testing.assert_close(a["model"][key], value, rtol=1e-3, atol=1e-5, msg=key)
 
 
-def test_cuda_device_without_a_gpu_is_a_config_error(tiny_config, tmp_path, monkeypatch):
+def test_cuda_device_without_a_gpu_is_a_device_error(tiny_config, tmp_path, monkeypatch):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
-    with pytest.raises(ConfigError, match="train.device is 'cuda' but this machine has no"):
+    with pytest.raises(DeviceError, match="train.device is 'cuda' but no CUDA device is available"):
         train(tiny_config("train.device=cuda"), tmp_path, progress=False)
     assert not any(tmp_path.iterdir())
 

@@ -1,0 +1,177 @@
+"""Bad input to the focused-stereo command: one line ``focused-stereo <command>: error: ...`` on
+stderr, exit code 2, no traceback; Ctrl-C: one ``interrupted`` line, exit code 130."""
+
+import shutil
+
+import pytest
+import torch
+from focused_stereo.checkpoint import atomic_save, read_checkpoint
+from focused_stereo.cli import main
+from focused_stereo.config import config_to_dict
+from focused_stereo.distributed import resolve_device
+from focused_stereo.errors import DeviceError
+
+# The tiny FlyingShapes run of test_cli.py, one step long: a checkpoint in about a second.
+TINY = [
+    "data.size=[32, 64]", "data.length=16", "data.val_length=3", "data.val_limit=2",
+    "data.max_disparity=8", "model.width=0.0625", "model.max_displacement=4",
+    "train.iterations=1", "train.batch_size=2", "train.val_every=0", "train.ckpt_every=0",
+    "train.log_every=1", "train.workers=0", "train.device=cpu",
+]
+
+
+def _train_args(run_dir, *extra):
+    args = ["train", "--config", "cpu-small", "--run-dir", str(run_dir), "--no-progress",
+            "--threads", "1"]
+    for override in [*TINY, *extra]:
+        args += ["--set", override]
+    return args
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("cli-errors") / "run"
+    assert main(_train_args(run_dir)) == 0
+    return run_dir
+
+
+def _error_line(capsys, command, args):
+    """Runs ``args``; the one stderr line, after checking the exit code and that it is alone."""
+    code = main(args)
+    out, err = capsys.readouterr()
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert "Traceback" not in out + err
+    assert code == 2, err
+    assert len(lines) == 1, err
+    assert lines[0].startswith(f"focused-stereo {command}: error: "), err
+    return lines[0]
+
+
+# -- config values ---------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("override", "fragment"),
+    [
+        ("train.seed=1234567890123456789012345", "'train.seed' must be in [0, 2**63 - 1]"),
+        ("train.seed=-1", "'train.seed' must be in [0, 2**63 - 1]"),
+        ("optim.milestones=[-5]", "'optim.milestones' must be increasing steps >= 0"),
+        ("train.device=gpu", "'train.device' must be"),
+    ],
+)
+def test_bad_config_values_are_refused_before_anything_is_written(tmp_path, capsys, override,
+                                                                  fragment):
+    assert fragment in _error_line(capsys, "train", _train_args(tmp_path / "r", override))
+    assert not (tmp_path / "r").exists()
+
+
+# -- arguments: refused while parsing, for every command alike --------------------------------
+@pytest.mark.parametrize(
+    ("args", "fragment"),
+    [
+        (["evaluate", "--checkpoint", "c.pt", "--dataset", "flying-shapes",
+          "--roc-threshold", "-1"], "argument --roc-threshold: must be a finite number > 0"),
+        (["evaluate", "--checkpoint", "c.pt", "--dataset", "flying-shapes",
+          "--roc-threshold", "nan"], "argument --roc-threshold: must be a finite number > 0"),
+        (["evaluate", "--checkpoint", "c.pt", "--dataset", "flying-shapes", "--limit", "-1"],
+         "argument --limit: must be an integer >= 1, got '-1'"),
+        (["evaluate", "--checkpoint", "c.pt", "--dataset", "flying-shapes", "--limit", "0"],
+         "argument --limit: must be an integer >= 1"),
+        (["evaluate", "--checkpoint", "c.pt", "--dataset", "flying-shapes", "--panels", "-1"],
+         "argument --panels: must be an integer >= 0"),
+        (["evaluate", "--checkpoint", "c.pt", "--dataset", "flying-shapes",
+          "--ensemble-fraction", "2"], "argument --ensemble-fraction: must be a number in [0, 1]"),
+        (["evaluate", "--checkpoint", "c.pt"], "the following arguments are required: --dataset"),
+        (["evaluate", "--checkpoint", "c.pt", "--dataset", "flying-shapes", "--bogus"],
+         "unrecognized arguments: --bogus"),
+        (["train", "--config", "cpu-small", "--threads", "0"],
+         "argument --threads: must be an integer >= 1"),
+        (["demo", "--iterations", "0"], "argument --iterations: must be an integer >= 1"),
+        (["reproduce", "--preset", "cpu", "--gamma", "-1"],
+         "argument --gamma: must be a finite number >= 0"),
+        (["study", "--jobs", "zero"], "argument --jobs: must be an integer >= 1, got 'zero'"),
+    ],
+)
+def test_bad_arguments(capsys, args, fragment):
+    assert fragment in _error_line(capsys, args[0], args)
+
+
+def test_output_folder_that_is_a_file(tmp_path, capsys):
+    file = tmp_path / "file"
+    file.write_text("")
+    pair = ["predict", "--checkpoint", "c.pt", "l.png", "r.png", "--out"]
+    line = _error_line(capsys, "predict", [*pair, str(file)])
+    assert f"argument --out: {file}: the output must be a folder, but it is a file" in line
+    line = _error_line(capsys, "predict", [*pair, str(file / "sub")])
+    assert f"the output must be a folder, but {file} is a file" in line
+    for command, option in (("evaluate", "--out"), ("train", "--run-dir"), ("study", "--out")):
+        args = {"evaluate": ["--checkpoint", "c.pt", "--dataset", "flying-shapes"],
+                "train": ["--config", "cpu-small"], "study": []}[command]
+        line = _error_line(capsys, command, [command, *args, option, str(file)])
+        assert f"argument {option}: {file}: the output must be a folder" in line
+
+
+# -- devices ---------------------------------------------------------------------------------
+def test_unknown_device_and_cuda_without_a_gpu(run, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    checkpoint = str(run / "checkpoints" / "last.pt")  # a good one: the device is the problem
+    predict = ["predict", "--checkpoint", checkpoint, "l.png", "r.png", "--out", str(tmp_path)]
+    line = _error_line(capsys, "predict", [*predict, "--device", "gpu"])
+    assert "--device: unknown device 'gpu'; use auto, cpu, cuda or cuda:N" in line
+    line = _error_line(capsys, "predict", [*predict, "--device", "cuda"])
+    assert "--device is 'cuda' but no CUDA device is available" in line
+    assert "checkpoint" not in line
+    evaluate = ["evaluate", "--checkpoint", checkpoint, "--dataset", "flying-shapes",
+                "--out", str(tmp_path / "e"), "--device", "cuda:1"]
+    assert "--device is 'cuda:1' but no CUDA" in _error_line(capsys, "evaluate", evaluate)
+    line = _error_line(capsys, "train", _train_args(tmp_path / "r", "train.device=cuda"))
+    assert "train.device is 'cuda' but no CUDA device is available" in line
+    with pytest.raises(DeviceError, match="device: unknown device 'cuda:x'"):
+        resolve_device("cuda:x")
+
+
+# -- resuming from a checkpoint whose step is not an integer ----------------------------------
+@pytest.mark.parametrize("step", [1.5, "1", True])
+def test_resume_from_a_checkpoint_with_a_bad_step(run, tmp_path, capsys, step):
+    run_dir = tmp_path / "run"
+    shutil.copytree(run, run_dir)
+    last = run_dir / "checkpoints" / "last.pt"
+    state = read_checkpoint(last)
+    state["config"] = config_to_dict(state["config"])
+    state["step"] = step
+    atomic_save(state, last)  # a valid envelope and checksum around the bad step
+    line = _error_line(capsys, "train", [*_train_args(run_dir, "train.iterations=2"), "--resume"])
+    assert f"{last}: checkpoint step must be an integer >= 0, got {step!r}" in line
+
+
+# -- training stops ---------------------------------------------------------------------------
+def test_non_finite_loss_before_the_first_checkpoint_says_there_is_none(tmp_path, capsys):
+    # With a learning rate of 1e30 the first step throws the weights out of float32's range.
+    args = _train_args(tmp_path / "r", "optim.lr=1e30", "train.iterations=4")
+    line = _error_line(capsys, "train", args)
+    assert "non-finite loss" in line and "no checkpoint had been written yet" in line
+    assert not (tmp_path / "r" / "checkpoints" / "last.pt").exists()
+
+
+@pytest.mark.parametrize("explicit", [False, True])
+def test_interrupt_during_a_checkpoint_save_exits_130(tmp_path, capsys, monkeypatch, explicit):
+    def interrupted_save(obj, file):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as interrupt:  # what torch's zip writer turns Ctrl-C into
+            error = RuntimeError("[enforce fail at inline_container.cc:603] . unexpected pos")
+            raise error from (interrupt if explicit else None)
+
+    monkeypatch.setattr(torch, "save", interrupted_save)
+    code = main(_train_args(tmp_path / "r"))
+    out, err = capsys.readouterr()
+    assert code == 130
+    assert err.strip() == "focused-stereo train: interrupted"
+    assert "Traceback" not in out + err
+
+
+def test_other_runtime_errors_keep_their_traceback(tmp_path, monkeypatch):
+    def failing_save(obj, file):
+        raise RuntimeError("a bug")
+
+    monkeypatch.setattr(torch, "save", failing_save)
+    with pytest.raises(RuntimeError, match="a bug"):
+        main(_train_args(tmp_path / "r"))
