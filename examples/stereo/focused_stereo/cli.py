@@ -348,7 +348,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "fine-tune from it the baseline and the focused loss with gamma = 0 and "
                     "gamma = 1 (as the paper fine-tunes DispFullNet), evaluate the three on "
                     "held-out scenes and write report.md (table, ROC plot, panels) and "
-                    "metrics.json. About 12 minutes on 2 cores; --quick under 2.")
+                    "metrics.json. About 12-16 minutes on 2 cores; --quick under 2.")
     p.add_argument("--out", type=_folder, default="runs/demo", metavar="DIR",
                    help="output folder (default runs/demo)")
     p.add_argument("--quick", action="store_true",
