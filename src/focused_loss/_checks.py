@@ -1,15 +1,29 @@
-"""One place for the checks of scalar parameters, so every constructor refuses bad values alike.
+"""One place for the argument checks, so that every function refuses bad input alike.
 
-Each check names the parameter and the value it got, and refuses NaN and infinity before any
-range test (``nan > 0`` is False, but ``inf > 0`` is True and would slip through).
+Each check names its owner (the function or class) and the argument. A wrong kind of value (not a
+number, not a tensor, a wrong dtype) raises ``TypeError``, a wrong value ``ValueError``. Scalar
+checks refuse NaN and infinity before any range test (``nan > 0`` is False, but ``inf > 0`` is
+True and would slip through).
 """
 
 from __future__ import annotations
 
 import math
 import numbers
+from typing import Literal
 
-__all__ = ["real_parameter"]
+import torch
+from torch import Tensor
+
+__all__ = [
+    "broadcastable",
+    "int_parameter",
+    "real_parameter",
+    "tensor_parameter",
+    "tensor_values",
+]
+
+TensorKind = Literal["floating-point", "bool", "bool or floating-point"]
 
 
 def real_parameter(
@@ -37,3 +51,71 @@ def real_parameter(
     if at_least is not None and not number >= at_least:
         raise ValueError(f"{owner} needs {name} >= {at_least:g}, got {name}={number}")
     return number
+
+
+def int_parameter(owner: str, name: str, value: object, *, at_least: int | None = None) -> int:
+    """``value`` as an int, checked against a closed lower bound.
+
+    Raises:
+        TypeError: ``value`` is not an integer (a bool or an integral float counts as none).
+        ValueError: ``value`` is below ``at_least``.
+    """
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{owner}: {name} must be an integer, got {type(value).__name__}")
+    number = int(value)
+    if at_least is not None and not number >= at_least:
+        raise ValueError(f"{owner} needs {name} >= {at_least}, got {name}={number}")
+    return number
+
+
+def tensor_parameter(
+    owner: str, name: str, value: object, *, kind: TensorKind = "floating-point"
+) -> Tensor:
+    """``value``, checked to be a tensor of the dtype ``kind`` (integers and complex are none).
+
+    Raises:
+        TypeError: ``value`` is not a tensor, or not of that kind.
+    """
+    if not isinstance(value, Tensor):
+        raise TypeError(f"{owner}: {name} must be a tensor, got {type(value).__name__}")
+    floating, boolean = value.is_floating_point(), value.dtype == torch.bool
+    if not ((floating and kind != "bool") or (boolean and kind != "floating-point")):
+        raise TypeError(f"{owner}: {name} must be a {kind} tensor, got {value.dtype}")
+    return value
+
+
+def broadcastable(owner: str, name: str, tensor: Tensor, shape: torch.Size, *, to: str) -> None:
+    """Check that ``tensor`` broadcasts to ``shape`` without enlarging it (a mask that broadcasts
+    its target *up* would count every element several times).
+
+    Raises:
+        ValueError: it does not.
+    """
+    try:
+        result = torch.broadcast_shapes(tensor.shape, shape)
+    except RuntimeError:
+        result = None
+    if result != shape:
+        raise ValueError(
+            f"{owner}: {name} of shape {tuple(tensor.shape)} is not broadcastable to {to} of "
+            f"shape {tuple(shape)}"
+        )
+
+
+def tensor_values(owner: str, name: str, ok: Tensor, problem: str) -> None:
+    """Refuse the values of a tensor argument unless the bool scalar ``ok`` holds.
+
+    On the CPU this raises at once; on other devices it is an asynchronous device-side assert, so
+    that no check waits for the device. Inside :func:`torch.compile` it is skipped (as the
+    losses' ``validate_args`` checks), since a data-dependent branch would break the graph.
+
+    Raises:
+        ValueError: ``ok`` is false (on the CPU): "``owner``: ``name`` ``problem``".
+    """
+    if torch.compiler.is_compiling():
+        return
+    message = f"{owner}: {name} {problem}"
+    if ok.device.type != "cpu":
+        torch._assert_async(ok, message)
+    elif not bool(ok):
+        raise ValueError(message)

@@ -120,11 +120,19 @@ def reduce_loss(
     """
     if reduction not in _REDUCTIONS:
         raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
+    if not isinstance(loss, Tensor) or not loss.is_floating_point():
+        raise TypeError("reduce_loss: loss must be a floating-point tensor")
     if weight is not None:
+        if not isinstance(weight, Tensor) or not (weight.dtype == torch.bool
+                                                  or weight.is_floating_point()):
+            raise TypeError("reduce_loss: weight must be a bool or floating-point tensor")
         # A weight that broadcasts the loss *up* would count each element several times.
         _check_broadcast("reduce_loss", "weight", weight, loss, target="loss")
+        if not torch.compiler.is_compiling():
+            _validate_values("reduce_loss", None, weight, arg="weight")
     if weight is not None and not weighted:
-        loss = loss * weight
+        # A zero weight drops its element even where the loss is NaN (0 * NaN would be NaN).
+        loss = torch.where(weight != 0, loss * weight, 0.0)
     if reduction == "none":
         return loss
     total = loss.sum()
@@ -333,7 +341,8 @@ def _focused(
     if reduction not in _REDUCTIONS:
         raise ValueError(f"{name}: reduction must be one of {_REDUCTIONS}, got {reduction!r}")
     source = _check_inputs(name, kind, pred, target, confidence, logits, mask)
-    logit_penalty = real_parameter(name, "logit_penalty", logit_penalty, at_least=0.0)
+    if not torch.compiler.is_compiling():  # the modules check it once, at construction
+        logit_penalty = real_parameter(name, "logit_penalty", logit_penalty, at_least=0.0)
     if validate_args and not torch.compiler.is_compiling():
         _validate_values(name, confidence, mask)
     variance_map = LinearVariance() if variance is None else resolve_variance(variance)
@@ -774,18 +783,23 @@ def _check_inputs(
     return source
 
 
-def _validate_values(name: str, confidence: Tensor | None, mask: Tensor | None) -> None:
+def _validate_values(
+    name: str, confidence: Tensor | None, mask: Tensor | None, arg: str = "mask"
+) -> None:
     """The checks that catch values which would give a wrong number silently: confidence outside
-    [0, 1] (or NaN) and negative or NaN weights. Logits need none: any value is a confidence, and
-    a NaN shows in the loss. On the CPU they raise with the values found; on other devices they
-    are device-side asserts, so that no check waits for the device."""
+    [0, 1] or NaN, and weights that are NaN, infinite or negative. Logits need none: any value is
+    a confidence, and a NaN shows in the loss. On the CPU they raise with the values found; on
+    other devices they are device-side asserts, so that no check waits for the device."""
     checks = []
     if confidence is not None:
+        checks.append((~torch.isnan(confidence).any(), "confidence", "has NaN values",
+                       confidence))
         checks.append((((confidence >= 0) & (confidence <= 1)).all(), "confidence",
                        "must lie in [0, 1]", confidence))
     if mask is not None and mask.is_floating_point():
-        checks.append((~torch.isnan(mask).any(), "mask", "has NaN weights", mask))
-        checks.append((((mask >= 0) | torch.isnan(mask)).all(), "mask", "has negative weights",
+        checks.append((~torch.isnan(mask).any(), arg, "has NaN weights", mask))
+        checks.append((~torch.isinf(mask).any(), arg, "has infinite weights", mask))
+        checks.append((((mask >= 0) | torch.isnan(mask)).all(), arg, "has negative weights",
                        mask))
     for ok, arg, problem, tensor in checks:
         message = f"{name}: {arg} of shape {tuple(tensor.shape)} {problem}"

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterable, Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ._checks import real_parameter
+from ._checks import broadcastable, int_parameter, real_parameter, tensor_parameter, tensor_values
 
 __all__ = ["MultiScaleLoss", "downsample_target"]
 
@@ -43,9 +44,10 @@ def downsample_target(
     mask ``False``.
 
     Args:
-        target: full-resolution target.
-        mask: bool mask or non-negative float weights broadcastable to ``target``, or ``None``.
-        size: output ``(h, w)``.
+        target: full-resolution floating-point target.
+        mask: bool mask or finite, non-negative float weights broadcastable to ``target``, or
+            ``None``.
+        size: output ``(h, w)``, two positive ints.
         divide_by_scale: divide the coarse target by the scale (:math:`f`, or the width ratio
             :math:`W / w` on an adaptive grid), for targets
             measured in pixels of their own resolution. The default keeps the values, for models
@@ -53,9 +55,18 @@ def downsample_target(
 
     Shape:
         - target: :math:`(B, C, H, W)`; mask: broadcastable to it.
-        - output: target and mask, both :math:`(B, C, h, w)`; the mask is bool if ``mask`` is
-          bool or ``None``, else float weights. Validity is per channel, since a target channel
-          may be non-finite on its own.
+        - output: target (in ``target``'s dtype; computed in at least float32) and mask, both
+          :math:`(B, C, h, w)`; the mask is bool if ``mask`` is bool or ``None``, else float
+          weights in the wider of the two dtypes. Validity is per channel, since a target
+          channel may be non-finite on its own.
+
+    Raises:
+        TypeError: ``target`` is not a floating-point tensor, ``mask`` neither bool nor floating
+            point, or ``size`` not two ints.
+        ValueError: ``target`` is not :math:`(B, C, H, W)` with :math:`C, H, W \ge 1`, ``mask``
+            does not broadcast to it, a size is not positive, or (on the CPU; an asynchronous
+            device-side assert elsewhere, skipped under :func:`torch.compile`) a float weight is
+            negative, NaN or infinite.
 
     Example:
         >>> import torch
@@ -65,16 +76,52 @@ def downsample_target(
         >>> coarse, valid
         (tensor([[[[3.]]]]), tensor([[[[True]]]]))
     """
-    if target.dim() != 4:
-        raise ValueError(f"target must have shape (B, C, H, W), got {tuple(target.shape)}")
-    finite = torch.isfinite(target)
+    owner = "downsample_target"
+    _check_target(owner, target, mask)
+    if isinstance(size, (str, bytes)) or not isinstance(size, Sequence):
+        raise TypeError(f"{owner}: size must be a pair of ints (h, w), got {size!r}")
+    if len(size) != 2:
+        raise ValueError(f"{owner}: size must be a pair of ints (h, w), got {size!r}")
+    height, width = (int_parameter(owner, f"size[{i}]", n, at_least=1) for i, n in enumerate(size))
+    return _downsample(target, mask, (height, width), divide_by_scale)
+
+
+def _check_target(owner: str, target: Tensor, mask: Tensor | None) -> None:
+    """The module's checks of a full-resolution target and its mask."""
+    tensor_parameter(owner, "target", target)
+    if target.dim() != 4 or 0 in target.shape[1:]:
+        raise ValueError(
+            f"{owner}: target must have shape (B, C, H, W) with C, H, W >= 1, got "
+            f"{tuple(target.shape)}"
+        )
     if mask is None:
-        weight = finite.to(target.dtype)
+        return
+    tensor_parameter(owner, "mask", mask, kind="bool or floating-point")
+    broadcastable(owner, "mask", mask, target.shape, to="target")
+    if mask.is_floating_point():
+        # A negative or NaN weight would corrupt the weighted average, an infinite one give
+        # inf / inf; the losses would never see either in the pooled coarse weights.
+        ok = ((mask >= 0) & (mask < math.inf)).all()
+        tensor_values(owner, "mask", ok, "must hold finite weights >= 0")
+
+
+def _downsample(
+    target: Tensor, mask: Tensor | None, size: tuple[int, int], divide_by_scale: bool
+) -> tuple[Tensor, Tensor]:
+    """:func:`downsample_target` of checked arguments."""
+    finite = torch.isfinite(target)
+    # At least float32, as in the losses, and as wide as the weights: a float16 product of
+    # target and weight, or a weight cast to a narrower target dtype, could overflow.
+    dtype = torch.promote_types(target.dtype, torch.float32)
+    if mask is not None and mask.is_floating_point():
+        dtype = torch.promote_types(dtype, mask.dtype)
+    if mask is None:
+        weight = finite.to(dtype)
     elif mask.dtype == torch.bool:
-        weight = (finite & mask).to(target.dtype)
+        weight = (finite & mask).to(dtype)
     else:
-        weight = torch.where(finite, mask.to(target.dtype), 0.0)
-    clean = torch.where(weight > 0, target, 0.0)
+        weight = torch.where(finite, mask.to(dtype), 0.0)
+    clean = torch.where(weight > 0, target.to(dtype), 0.0)
     if tuple(target.shape[-2:]) == tuple(size):
         coarse_weight = weight
         coarse = clean
@@ -96,9 +143,10 @@ def downsample_target(
         coarse = numerator / torch.where(denominator > 0, denominator, 1.0)
         if divide_by_scale:
             coarse = coarse / scale
+    coarse = coarse.to(target.dtype)
     if mask is None or mask.dtype == torch.bool:
         return coarse, coarse_weight > 0
-    return coarse, coarse_weight
+    return coarse, coarse_weight.to(torch.promote_types(target.dtype, mask.dtype))
 
 
 def _padded_grid_factor(full: Sequence[int], size: Sequence[int]) -> int | None:
@@ -137,7 +185,14 @@ class MultiScaleLoss(nn.Module):
         ``ms(preds, target, confidences=None, *, logits=None, mask=None)``: ``preds`` a sequence
         of :math:`(B, C, h_s, w_s)` tensors; ``confidences`` or ``logits`` ``None`` or a sequence
         of tensors broadcastable to each scale's prediction; ``target`` :math:`(B, C, H, W)`;
-        ``mask`` broadcastable to ``target``.
+        ``mask`` broadcastable to ``target`` (bool, or finite non-negative weights).
+
+    Raises:
+        TypeError: ``preds``, ``confidences`` or ``logits`` is not a sequence, a prediction not a
+            floating-point tensor, or ``target`` or ``mask`` of a wrong dtype.
+        ValueError: a sequence's length differs from the number of weights, a prediction is not
+            :math:`(B, C, h, w)` with the target's :math:`B, C` and :math:`h, w \ge 1`, or the
+            target or mask is refused as in :func:`downsample_target`.
 
     Example:
         >>> import torch
@@ -196,21 +251,14 @@ class MultiScaleLoss(nn.Module):
         logits: Sequence[Tensor] | None = None,
         mask: Tensor | None = None,
     ) -> Tensor:
-        n = len(self._weights)
-        if len(preds) != n:
-            raise ValueError(f"preds has {len(preds)} scales but weights has {n}")
-        for arg, seq in (("confidences", confidences), ("logits", logits)):
-            if seq is not None and len(seq) != n:
-                raise ValueError(f"{arg} has {len(seq)} scales but weights has {n}")
+        self._check_inputs(preds, target, confidences, logits, mask)
         total = None
         with torch.no_grad():
             pyramid = {}
             for pred in preds:
                 size = (pred.shape[-2], pred.shape[-1])
                 if size not in pyramid:
-                    pyramid[size] = downsample_target(
-                        target, mask, size, divide_by_scale=self.divide_by_scale
-                    )
+                    pyramid[size] = _downsample(target, mask, size, self.divide_by_scale)
         for s, (weight, pred) in enumerate(zip(self._weights, preds, strict=True)):
             coarse_target, coarse_mask = pyramid[(pred.shape[-2], pred.shape[-1])]
             value = self.loss(
@@ -224,6 +272,35 @@ class MultiScaleLoss(nn.Module):
             total = term if total is None else total + term
         assert total is not None  # weights name at least one scale (for mypy)
         return total
+
+    def _check_inputs(
+        self,
+        preds: Sequence[Tensor],
+        target: Tensor,
+        confidences: Sequence[Tensor] | None,
+        logits: Sequence[Tensor] | None,
+        mask: Tensor | None,
+    ) -> None:
+        owner, n = "MultiScaleLoss", len(self._weights)
+        for arg, seq in (("preds", preds), ("confidences", confidences), ("logits", logits)):
+            if seq is None and arg != "preds":
+                continue
+            # A tensor is a sequence too: one batch would be read as B scales.
+            if isinstance(seq, Tensor) or not isinstance(seq, Sequence):
+                raise TypeError(
+                    f"{owner}: {arg} must be a sequence with one tensor per scale, got "
+                    f"{type(seq).__name__}"
+                )
+            if len(seq) != n:
+                raise ValueError(f"{owner}: {arg} has {len(seq)} scales but weights has {n}")
+        _check_target(owner, target, mask)
+        for s, pred in enumerate(preds):
+            tensor_parameter(owner, f"preds[{s}]", pred)
+            if pred.dim() != 4 or pred.shape[:2] != target.shape[:2] or 0 in pred.shape[2:]:
+                raise ValueError(
+                    f"{owner}: preds[{s}] must have shape (B, C, h, w) with the target's "
+                    f"(B, C) = {tuple(target.shape[:2])} and h, w >= 1, got {tuple(pred.shape)}"
+                )
 
     def extra_repr(self) -> str:
         return f"weights={self._weights}, divide_by_scale={self.divide_by_scale}"

@@ -18,7 +18,7 @@ import math
 import torch
 from torch import Tensor
 
-from ._checks import real_parameter
+from ._checks import real_parameter, tensor_parameter
 from .functional import DEFAULT_LOGIT_PENALTY
 from .priors import PowerPrior, Prior
 from .priors import resolve as resolve_prior
@@ -62,8 +62,12 @@ def optimal_confidence(
     separate minima lie within one grid cell of each other. The search holds
     129 values per element in memory.
 
+    An infinite error gives :math:`c^* = 0`, the limit as :math:`e \to \infty`: the data term
+    :math:`e / b(c)` then outweighs the rest and wants the largest scale, :math:`b(0) = b_{\max}`.
+
     Args:
-        error: absolute errors :math:`e \ge 0` (negative values are treated as :math:`|e|`).
+        error: floating-point absolute errors :math:`e \ge 0` (negative values are treated as
+            :math:`|e|`); :math:`\pm\infty` is allowed, NaN is not.
         variance: variance map or its name (default ``LinearVariance(k=4.0, a=5.0)``).
         prior: confidence prior or its name (default ``PowerPrior(gamma=1.0)``).
         logit_penalty: weight :math:`\lambda \ge 0` of the losses' ridge on the logit; the
@@ -71,6 +75,11 @@ def optimal_confidence(
 
     Returns:
         Tensor of the shape of ``error`` (at least float32), without gradient.
+
+    Raises:
+        TypeError: ``error`` is not a floating-point tensor.
+        ValueError: ``error`` has a NaN, which has no optimum (the search would silently pick
+            a candidate), or ``logit_penalty`` is negative or not finite.
 
     Example:
         >>> import torch
@@ -82,19 +91,26 @@ def optimal_confidence(
         >>> optimal_confidence(e[:1], prior=PowerPrior(1.0), **paper)
         tensor([0.4167])
         >>> optimal_confidence(e, prior=PowerPrior(0.0))  # the default ridge: finite logits
-        tensor([0.0385, 0.9784])
+        tensor([0.0382, 0.9872])
     """
+    owner = "optimal_confidence"
+    tensor_parameter(owner, "error", error)
+    if bool(torch.isnan(error).any()):
+        raise ValueError(f"{owner}: error has NaN values, which have no optimum")
     variance_map = resolve_variance(variance)
     prior_obj = resolve_prior(prior)
-    penalty = real_parameter("optimal_confidence", "logit_penalty", logit_penalty, at_least=0.0)
+    penalty = real_parameter(owner, "logit_penalty", logit_penalty, at_least=0.0)
     dtype = torch.promote_types(error.dtype, torch.float32)
     e = error.detach().to(dtype).abs()
     with torch.no_grad():
         if penalty == 0.0 and type(variance_map) is LinearVariance and isinstance(
             prior_obj, PowerPrior
         ):
-            return _closed_form(e, variance_map, prior_obj.gamma)
-        return _numeric(e, variance_map, prior_obj, penalty)
+            c = _closed_form(e, variance_map, prior_obj.gamma)
+        else:
+            c = _numeric(e, variance_map, prior_obj, penalty)
+        # Every candidate's loss is inf there, so the search alone would pick one arbitrarily.
+        return torch.where(torch.isinf(e), 0.0, c)
 
 
 def _loss(e: Tensor, c: Tensor, variance: VarianceMap, prior: Prior, penalty: float) -> Tensor:
@@ -118,13 +134,19 @@ def _best_of(
 
 def _closed_form(e: Tensor, variance: LinearVariance, gamma: float) -> Tensor:
     k, a = variance.k, variance.a
-    qa = k * k * (1.0 - gamma)
-    qb = k * (e - a + 2.0 * gamma * a)
-    qc = -gamma * a * a
+    # The quadratic of the docstring divided by k, so that qb cannot overflow for a finite e.
+    qa = k * (1.0 - gamma)
+    qb = e - a + 2.0 * gamma * a
+    qc = -gamma * a * a / k
+    # sqrt(qb^2 + d) with qb^2 scaled by the larger of qb^2 and |d|: unscaled, qb^2 overflows
+    # for a huge error, the small root becomes 0, whose loss is inf, and c = 1 would win.
+    d = -4.0 * qa * qc
+    scale = qb.abs().clamp(min=max(math.sqrt(abs(d)), torch.finfo(e.dtype).tiny))
+    sqrt_disc = scale * torch.sqrt((qb / scale).square() + d / scale.square())
     # Cancellation-free roots q / qa and qc / q, q = -(qb + sign(qb) sqrt(disc)) / 2: the naive
     # formula loses the small root entirely for tiny gamma. Complex roots give NaN, never chosen.
-    sqrt_disc = torch.sqrt(qb * qb - 4.0 * qa * qc)
-    q = -0.5 * (qb + torch.where(qb >= 0, sqrt_disc, -sqrt_disc))
+    # Halved term by term, so that the sum cannot overflow either.
+    q = -0.5 * qb - 0.5 * torch.where(qb >= 0, sqrt_disc, -sqrt_disc)
     roots = torch.stack((q / qa if qa != 0.0 else torch.full_like(q, math.nan), qc / q), dim=-1)
     inside = (roots >= 0) & (roots <= 1)
     roots = torch.where(inside, roots, torch.full_like(roots, math.nan))

@@ -394,9 +394,10 @@ def test_values_that_would_be_silently_wrong_are_refused_by_default():
     pred, target, logits, mask = _inputs(shape=(2, 1, 4, 4))
     conf = torch.sigmoid(logits.detach())
     for bad in (conf + 1.0, conf - 1.0, torch.full_like(conf, float("nan"))):
-        with pytest.raises(ValueError, match=r"confidence of shape \(2, 1, 4, 4\) must lie in"):
+        message = r"confidence of shape \(2, 1, 4, 4\) (must lie in \[0, 1\]|has NaN values)"
+        with pytest.raises(ValueError, match=message):
             FocusedL1()(pred, target, bad)
-        with pytest.raises(ValueError, match="confidence .* must lie in"):
+        with pytest.raises(ValueError, match=message):
             FF.focused_l2_loss(pred, target, bad)
         FocusedL1(validate_args=False)(pred, target, bad)  # opted out: no check
     with pytest.raises(ValueError, match="mask of shape .* has negative weights"):

@@ -160,3 +160,84 @@ def test_masked_l1_baseline_never_sees_invalid_pixels():
     loss = MultiScaleLoss(MaskedL1(), [1.0] * 5)(preds, target, mask=mask)
     assert torch.isfinite(loss)
     assert all(torch.isfinite(g).all() for g in torch.autograd.grad(loss, preds))
+
+
+T4 = torch.zeros(1, 1, 4, 4)
+
+
+@pytest.mark.parametrize(
+    ("call", "error", "message"),
+    [
+        # these used to fail with raw IndexError / broadcast / ZeroDivisionError tracebacks
+        (lambda: downsample_target(torch.zeros(4), None, (2, 2)), ValueError,
+         r"target must have shape \(B, C, H, W\)"),
+        (lambda: downsample_target(T4, torch.ones(1, 1, 3, 3, dtype=torch.bool), (2, 2)),
+         ValueError, "mask of shape .* is not broadcastable to target"),
+        (lambda: downsample_target(T4, None, (0, 0)), ValueError, r"size\[0\] >= 1"),
+        # a mask that broadcasts the target up would pool one target several times over
+        (lambda: downsample_target(T4, torch.ones(2, 1, 4, 4, dtype=torch.bool), (2, 2)),
+         ValueError, "not broadcastable to target"),
+        (lambda: downsample_target(torch.zeros(1, 0, 4, 4), None, (2, 2)), ValueError,
+         "C, H, W >= 1"),
+        (lambda: downsample_target(T4, None, (2,)), ValueError, "size must be a pair"),
+        (lambda: downsample_target(T4, None, "22"), TypeError, "size must be a pair"),
+        (lambda: downsample_target(T4, None, (2.0, 2)), TypeError, r"size\[0\] must be an int"),
+        (lambda: downsample_target(T4.long(), None, (2, 2)), TypeError,
+         "target must be a floating-point tensor"),
+        (lambda: downsample_target(T4, torch.ones(4, dtype=torch.int64), (2, 2)), TypeError,
+         "mask must be a bool or floating-point tensor"),
+    ],
+)
+def test_downsample_target_refuses_bad_input_by_name(call, error, message):
+    with pytest.raises(error, match=f"downsample_target.*{message}"):
+        call()
+
+
+@pytest.mark.parametrize("bad", [-1.0, float("nan"), float("inf")])
+def test_weights_must_be_finite_and_non_negative(bad):
+    # Pooled, a negative or NaN weight corrupts the coarse target, and the losses only ever see
+    # the coarse weights; an infinite one gives inf / inf.
+    weights = torch.ones(1, 1, 4, 4)
+    weights[..., 1, 2] = bad
+    with pytest.raises(ValueError, match="downsample_target: mask must hold finite weights"):
+        downsample_target(T4, weights, (2, 2))
+    with pytest.raises(ValueError, match="MultiScaleLoss: mask must hold finite weights"):
+        MultiScaleLoss(MaskedL1(), [1.0])([T4], T4, mask=weights)
+
+
+def test_float16_target_and_large_weights_do_not_overflow():
+    # The pooling runs in at least float32 and in the weights' dtype: float16 products (60000 *
+    # 2) and float64 weights cast to float16 would be inf.
+    target = torch.full((1, 1, 4, 4), 60000.0, dtype=torch.float16)
+    coarse, weight = downsample_target(target, torch.full((4, 4), 2.0), (2, 2))
+    assert coarse.dtype == torch.float16 and torch.all(coarse == 60000.0)
+    assert weight.dtype == torch.float32 and torch.all(weight == 2.0)
+    _, wide = downsample_target(target, torch.full((4, 4), 1e6, dtype=torch.float64), (2, 2))
+    assert wide.dtype == torch.float64 and torch.all(wide == 1e6)
+
+
+@pytest.mark.parametrize(
+    ("preds", "target", "mask", "error", "message"),
+    [
+        ([torch.zeros(4)], torch.zeros(4), None, ValueError, "target must have shape"),
+        ([torch.zeros(4)], T4, None, ValueError, r"preds\[0\] must have shape \(B, C, h, w\)"),
+        ([torch.zeros(2, 1, 2, 2)], T4, None, ValueError, r"target's \(B, C\) = \(1, 1\)"),
+        ([torch.zeros(1, 3, 2, 2)], T4, None, ValueError, r"preds\[0\] must have shape"),
+        ([torch.zeros(1, 1, 0, 2)], T4, None, ValueError, "h, w >= 1"),
+        ([T4], T4, torch.ones(3, dtype=torch.bool), ValueError, "mask of shape"),
+        (T4, T4, None, TypeError, "preds must be a sequence"),
+        ([T4.long()], T4, None, TypeError, r"preds\[0\] must be a floating-point tensor"),
+    ],
+)
+def test_multiscale_refuses_bad_shapes_by_name(preds, target, mask, error, message):
+    with pytest.raises(error, match=f"MultiScaleLoss: .*{message}"):
+        MultiScaleLoss(MaskedL1(), [1.0])(preds, target, mask=mask)
+
+
+def test_a_mask_may_broadcast_over_channels_and_batch():
+    target, mask = _sparse_target(shape=(2, 3, 8, 8))
+    preds = [torch.zeros(2, 3, 8, 8), torch.zeros(2, 3, 4, 4)]
+    shared = mask[:1, :1]  # (1, 1, H, W): one mask for every image and channel
+    loss = MultiScaleLoss(MaskedL1(), [1.0, 1.0])(preds, target, mask=shared)
+    want = MultiScaleLoss(MaskedL1(), [1.0, 1.0])(preds, target, mask=shared.expand_as(target))
+    torch.testing.assert_close(loss, want)

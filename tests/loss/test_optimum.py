@@ -46,7 +46,7 @@ def test_uniform_prior_interior_optimum():
 
 
 @given(
-    st.floats(0.0, 50.0),
+    st.floats(0.0, 50.0) | st.floats(0.0, 1e300),  # huge errors: (k e)^2 would overflow
     st.floats(0.0, 6.0),
     st.floats(0.5, 6.0),
     st.floats(1.01, 4.0),
@@ -124,3 +124,24 @@ def test_penalised_optimum_ranks_every_error(gamma):
     interior = (paper > 0.3) & (paper < 0.9)
     assert interior.sum() > 10
     assert (ridge[interior] - paper[interior]).abs().max() < 0.03
+
+
+def test_nan_error_is_refused_and_inf_is_the_limit():
+    with pytest.raises(ValueError, match="optimal_confidence: error has NaN"):
+        optimal_confidence(torch.tensor(float("nan")))  # used to return 0
+    with pytest.raises(TypeError, match="optimal_confidence: error must be a floating-point"):
+        optimal_confidence(torch.tensor([1, 2]))
+    inf = torch.tensor([float("inf"), -float("inf")])
+    # c* -> 0 as e -> inf (the data term wants the largest scale), on both solvers
+    for options in ({}, {"logit_penalty": 0.0}, {"variance": "exponential", "prior": "beta"}):
+        assert optimal_confidence(inf, **options).tolist() == [0.0, 0.0]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("gamma", [0.5, 1.0, 2.0])
+def test_closed_form_survives_huge_errors(gamma, dtype):
+    # The small root gamma a^2 / (k e) used to underflow to 0 once (k e)^2 overflowed, and the
+    # endpoint c = 1 won (loss e) over c = 0 (loss inf): c* jumped from ~0 to 1.
+    e = torch.tensor([1e6, 1e30, 3e38], dtype=dtype)
+    c = optimal_confidence(e, prior=PowerPrior(gamma), logit_penalty=0.0)
+    torch.testing.assert_close(c, gamma * 25.0 / 4.0 / e, rtol=1e-4, atol=0.0)

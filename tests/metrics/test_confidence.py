@@ -15,6 +15,7 @@ from focused_loss.metrics import (
     default_densities,
     default_fractions,
     optimal_auc,
+    oracle_auc,
     oracle_roc_curve,
     roc_curve,
     sparsification_curve,
@@ -247,6 +248,84 @@ def test_ause_sign_and_value(reference):
 def test_bad_input_raises(call, message):
     with pytest.raises(ValueError, match=message):
         call()
+
+
+EMPTY = torch.zeros(4, dtype=torch.bool)
+
+
+@pytest.mark.parametrize(
+    "call",
+    [
+        lambda: roc_curve(torch.rand(4), torch.rand(4), mask=EMPTY),
+        lambda: oracle_roc_curve(torch.rand(4), mask=EMPTY),
+        lambda: sparsification_curve(torch.rand(4), torch.rand(4), mask=EMPTY),
+        lambda: ause(torch.rand(4), torch.rand(4), mask=EMPTY),
+        lambda: ause(torch.rand(4), torch.rand(4), mask=EMPTY, normalize=True),
+        lambda: sparsification_curve(torch.rand(4), torch.full((4,), float("nan"))),
+    ],
+    ids=["roc", "oracle_roc", "sparsification", "ause", "ause_normalized", "all_nan_error"],
+)
+def test_no_valid_pixel_is_one_value_error_everywhere(call):
+    # sparsification_curve and ause used to fail inside the radix select ("Index put requires
+    # the source and destination dtypes match"); like roc_curve they now refuse up front.
+    with pytest.raises(ValueError, match="no valid pixel"):
+        call()
+
+
+@pytest.mark.parametrize("dtype", [torch.int64, torch.uint8, torch.bool])
+@pytest.mark.parametrize(
+    ("name", "call"),
+    [
+        ("roc_curve", lambda c, e: roc_curve(c, e)),
+        ("sparsification_curve", lambda c, e: sparsification_curve(c, e)),
+        ("ause", lambda c, e: ause(c, e)),
+    ],
+)
+def test_integer_confidence_and_error_are_refused_by_name(name, call, dtype):
+    # One rule for every metric: floating point only, no silent cast (an unsigned error would
+    # wrap when negated for the oracle; the evaluator's logit binning needs floats).
+    values = torch.tensor([1, 0, 1, 0]).to(dtype)
+    with pytest.raises(TypeError, match=f"{name}: confidence must be a floating-point tensor"):
+        call(values, torch.rand(4))
+    with pytest.raises(TypeError, match=f"{name}: error must be a floating-point tensor"):
+        call(torch.rand(4), values)
+    with pytest.raises(TypeError, match="oracle_roc_curve: error must be a floating-point"):
+        oracle_roc_curve(values)
+    assert bool(torch.isfinite(call(values.float(), torch.rand(4))).all())  # .float() is the fix
+
+
+@pytest.mark.parametrize(
+    ("call", "error", "message"),
+    [
+        (lambda: roc_curve([0.5], torch.rand(1)), TypeError, "confidence must be a tensor"),
+        (lambda: roc_curve(torch.rand(3), torch.rand(3), mask=torch.ones(3)), TypeError,
+         "mask must be a bool tensor"),
+        (lambda: roc_curve(torch.rand(3), torch.rand(3), threshold="1"), TypeError,
+         "threshold must be a real number"),
+        (lambda: roc_curve(torch.rand(3), torch.rand(3), densities="0.5"), TypeError,
+         "densities must be a sequence"),
+        (lambda: roc_curve(torch.rand(3), torch.tensor([0.5, -2.0, 1.0])), ValueError,
+         "error must be >= 0"),
+        (lambda: auc(torch.full((20,), float("nan"))), ValueError, "curve must be finite"),
+        (lambda: auc(torch.zeros(20, dtype=torch.int64)), TypeError, "curve must be a floating"),
+        (lambda: optimal_auc("0.5"), TypeError, "error_rate must be a real number"),
+        (lambda: optimal_auc(float("nan")), ValueError, "error_rate must be finite"),
+        (lambda: oracle_auc(torch.tensor([0, 1])), TypeError, "error_rate must be a floating"),
+        (lambda: oracle_auc(float("nan")), ValueError, "error_rate must be finite"),
+        (lambda: auc_ratio("0.1", 0.2), TypeError, "optimal must be a real number"),
+        (lambda: auc_ratio(torch.rand(3), torch.rand(2)), ValueError, "do not broadcast"),
+    ],
+)
+def test_bad_argument_kinds_are_refused_by_name(call, error, message):
+    with pytest.raises(error, match=message):
+        call()
+
+
+def test_a_negative_error_behind_the_mask_is_ignored():
+    error = torch.tensor([0.5, -3.0, 2.0])  # -3 is a masked-out pixel, never looked at
+    mask = torch.tensor([True, False, True])
+    torch.testing.assert_close(roc_curve(torch.rand(3), error, mask=mask, densities=[1.0]),
+                               torch.tensor([0.5], dtype=torch.float64))
 
 
 def test_nan_confidence_at_invalid_pixels_is_ignored():

@@ -210,6 +210,22 @@ def test_evaluator_bad_input_raises(args, message):
         ConfidenceEvaluator().update(*args)
 
 
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        ((torch.tensor([[1, 0], [0, 1]]), torch.rand(2, 2)), "confidence must be a floating"),
+        ((torch.ones(2, 2, dtype=torch.bool), torch.rand(2, 2)), "confidence must be a floating"),
+        ((torch.rand(2, 2), torch.tensor([[1, 0], [0, 1]])), "error must be a floating"),
+        ((torch.rand(2, 2), torch.rand(2, 2), torch.ones(2, 2)), "mask must be a bool tensor"),
+        ((torch.rand(2, 2), [[0.5, 0.5]]), "error must be a tensor"),
+    ],
+)
+def test_evaluator_refuses_wrong_dtypes_by_name(args, message):
+    # As every metric: integer confidences are refused, not cast (the logit bins need floats).
+    with pytest.raises(TypeError, match=f"ConfidenceEvaluator.update: {message}"):
+        ConfidenceEvaluator().update(*args)
+
+
 def test_evaluator_settings_are_checked():
     with pytest.raises(ValueError, match="threshold"):
         ConfidenceEvaluator(threshold=float("nan"))
@@ -217,6 +233,10 @@ def test_evaluator_settings_are_checked():
         ConfidenceEvaluator(convention="paper")
     with pytest.raises(ValueError, match="num_bins"):
         ConfidenceEvaluator(num_bins=0)
+    with pytest.raises(TypeError, match="num_bins must be an integer"):
+        ConfidenceEvaluator(num_bins=2.5)
+    with pytest.raises(TypeError, match="threshold must be a real number"):
+        ConfidenceEvaluator(threshold="1")
 
 
 WORKER = """
@@ -287,6 +307,22 @@ def test_regression_evaluator_skips_empty_images():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         ev.update(pred[0], target[0])  # a valid image: no warning
+
+
+@pytest.mark.parametrize(
+    ("args", "error", "message"),
+    [
+        ((torch.tensor([1, 2]), torch.rand(2)), TypeError, "pred must be a floating"),
+        ((torch.rand(2), torch.rand(2), torch.ones(2)), TypeError, "mask must be a bool tensor"),
+        (([1.0], torch.rand(1)), TypeError, "pred must be a tensor"),
+        ((torch.rand(2), torch.rand(3)), ValueError, "pred and target must have the same"),
+    ],
+)
+def test_regression_evaluator_bad_input_is_refused_by_name(args, error, message):
+    with pytest.raises(error, match=f"RegressionEvaluator.update: {message}"):
+        RegressionEvaluator().update(*args)
+    with pytest.raises(TypeError, match="RegressionEvaluator: thresholds must be a sequence"):
+        RegressionEvaluator(thresholds="13")
 
 
 def test_an_oracle_confidence_scores_ratio_one():

@@ -45,3 +45,25 @@ def test_invalid_pixels_are_ignored():
 def test_bad_input_raises(args, message):
     with pytest.raises(ValueError, match=message):
         regression_metrics(*args)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        ((torch.tensor([1, 2]), torch.rand(2)), "pred must be a floating-point tensor"),
+        ((torch.rand(2), torch.tensor([True, False])), "target must be a floating-point tensor"),
+        ((torch.rand(2), torch.rand(2), torch.ones(2)), "mask must be a bool tensor"),
+        ((torch.rand(2), torch.rand(2), None, "13"), "thresholds must be a sequence"),
+        ((torch.rand(2), torch.rand(2), None, 3.0), "thresholds must be a sequence"),
+        ((torch.rand(2), torch.rand(2), None, ("1",)), r"thresholds\[0\] must be a real"),
+    ],
+)
+def test_wrong_kinds_raise_type_errors_by_name(args, message):
+    with pytest.raises(TypeError, match=f"regression_metrics: {message}"):
+        regression_metrics(*args)
+
+
+def test_thresholds_may_be_a_tensor():
+    result = regression_metrics(torch.tensor([0.0, 2.0]), torch.zeros(2),
+                                thresholds=torch.tensor([1.0]))
+    assert result["bad1.0"] == 0.5

@@ -6,6 +6,12 @@ Conventions used throughout:
   :class:`~focused_loss.metrics.ConfidenceEvaluator`'s whole-dataset histogram needs ``[0, 1]``).
 - ``error`` is the per-pixel absolute error ``|prediction - target|``. A pixel is valid where
   ``mask`` is true and ``error`` is finite (an inf / NaN target makes the error non-finite).
+  A negative error at a valid pixel is refused: it is a signed residual, which would count as
+  correct however large it is.
+- ``confidence`` and ``error`` must be floating-point tensors and ``mask`` a bool tensor; any
+  other dtype raises ``TypeError`` naming the argument. Integer data is refused rather than
+  cast, alike in every metric: the evaluator's logit histogram needs float confidences in
+  ``[0, 1]``, and an unsigned error would wrap when negated for the oracle. Call ``.float()``.
 - The ROC curve of Hu & Mordohai (PAMI 2012) plots, for densities ``p`` (default 5%, 10%, ...,
   100%), the error *rate* (a fraction in ``[0, 1]``, not a percentage) of the ``n = round(p N)``
   most confident of the ``N`` valid pixels, where a pixel is wrong when ``error > threshold``.
@@ -15,11 +21,13 @@ Conventions used throughout:
 from __future__ import annotations
 
 import math
+import numbers
 from typing import Literal
 
 import torch
 from torch import Tensor
 
+from focused_loss._checks import real_parameter, tensor_parameter
 from focused_loss.metrics._ranking import sorted_prefix_sums, split_at_densities
 
 Ties = Literal["average", "include", "sort"]
@@ -38,57 +46,95 @@ def default_fractions(device: torch.device | str | None = None) -> Tensor:
     return torch.arange(0, 20, dtype=torch.float64, device=device) / 20
 
 
-def _grid(values, default: Tensor, *, name: str, low_open: bool) -> Tensor:
-    grid = default if values is None else torch.as_tensor(values, dtype=torch.float64)
+def _grid(owner: str, values, default: Tensor, *, name: str, low_open: bool) -> Tensor:
+    if values is None:
+        grid = default
+    elif isinstance(values, Tensor) and values.is_complex():  # as_tensor would drop the imag
+        raise TypeError(f"{owner}: {name} must be real, got {values.dtype}")
+    else:
+        try:
+            grid = torch.as_tensor(values, dtype=torch.float64)
+        except TypeError as exc:  # a string, None, ...: torch's message names no argument
+            raise TypeError(
+                f"{owner}: {name} must be a sequence of real numbers, got {values!r}"
+            ) from exc
     grid = grid.to(device=default.device, dtype=torch.float64)
     if grid.ndim != 1 or grid.numel() == 0:
-        raise ValueError(f"{name} must be a non-empty 1-D sequence, got shape {tuple(grid.shape)}")
+        raise ValueError(
+            f"{owner}: {name} must be a non-empty 1-D sequence, got shape {tuple(grid.shape)}"
+        )
     if not bool(torch.isfinite(grid).all()) or bool((grid[1:] <= grid[:-1]).any()):
-        raise ValueError(f"{name} must be finite and strictly increasing, got {grid.tolist()}")
+        raise ValueError(
+            f"{owner}: {name} must be finite and strictly increasing, got {grid.tolist()}"
+        )
     low, high = float(grid[0]), float(grid[-1])
     if (low <= 0.0 if low_open else low < 0.0) or (high > 1.0 if low_open else high >= 1.0):
         interval = "(0, 1]" if low_open else "[0, 1)"
-        raise ValueError(f"{name} must lie in {interval}, got {grid.tolist()}")
+        raise ValueError(f"{owner}: {name} must lie in {interval}, got {grid.tolist()}")
     return grid
 
 
 def as_images(
-    confidence: Tensor, error: Tensor, mask: Tensor | None, *, per_image: bool
+    owner: str,
+    confidence: Tensor | None,
+    error: Tensor,
+    mask: Tensor | None,
+    *,
+    per_image: bool,
 ) -> tuple[Tensor, Tensor, Tensor, int]:
-    """Validate inputs and flatten them to ``(confidence, error, image_index, B)``.
+    """The metrics' one check of their inputs; flattens them to ``(confidence, error,
+    image_index, B)``.
 
-    With ``per_image`` a tensor of 3 or more dimensions is a batch: its leading dimension indexes
-    images. Otherwise all pixels form one image. Invalid pixels get image index ``B`` (a row no
-    query asks about), which avoids compacting the inputs; their error is returned unchanged.
+    ``confidence=None`` ranks by the oracle ``-error``. With ``per_image`` a tensor of 3 or more
+    dimensions is a batch: its leading dimension indexes images, and an image may lack valid
+    pixels. Otherwise all pixels form one image, which must have one. Invalid pixels get image
+    index ``B`` (a row no query asks about), which avoids compacting the inputs; their error is
+    returned unchanged.
+
+    Raises:
+        TypeError: ``confidence`` or ``error`` is not a floating-point tensor, or ``mask`` not a
+            bool tensor.
+        ValueError: the shapes differ, the input is empty, ``confidence`` is NaN or ``error``
+            negative at a valid pixel, or (without ``per_image``) no pixel is valid. Messages
+            start with ``owner``.
     """
-    if not isinstance(confidence, Tensor) or not isinstance(error, Tensor):
-        raise ValueError("confidence and error must be tensors")
-    if confidence.shape != error.shape:
+    if confidence is not None:
+        tensor_parameter(owner, "confidence", confidence)
+    tensor_parameter(owner, "error", error)
+    if confidence is not None and confidence.shape != error.shape:
         raise ValueError(
-            f"confidence and error must have the same shape, got {tuple(confidence.shape)} "
-            f"and {tuple(error.shape)}"
+            f"{owner}: confidence and error must have the same shape, got "
+            f"{tuple(confidence.shape)} and {tuple(error.shape)}"
         )
-    if mask is not None and mask.shape != confidence.shape:
-        raise ValueError(
-            f"mask must have the shape of confidence {tuple(confidence.shape)}, "
-            f"got {tuple(mask.shape)}"
-        )
-    if confidence.numel() == 0:
-        raise ValueError("confidence and error are empty")
-    if confidence.is_complex() or error.is_complex():
-        raise ValueError("confidence and error must be real")
-    confidence, error = confidence.detach(), error.detach()  # metrics carry no gradient
+    if mask is not None:
+        tensor_parameter(owner, "mask", mask, kind="bool")
+        if mask.shape != error.shape:
+            raise ValueError(
+                f"{owner}: mask must have the shape of error {tuple(error.shape)}, "
+                f"got {tuple(mask.shape)}"
+            )
+    if error.numel() == 0:
+        raise ValueError(f"{owner}: confidence and error are empty")
+    error = error.detach()  # metrics carry no gradient
+    confidence = -error if confidence is None else confidence.detach()
     num_images = confidence.shape[0] if per_image and confidence.ndim >= 3 else 1
     valid = error.abs() < math.inf  # false for inf and NaN
     if mask is not None:
-        valid &= mask.to(torch.bool)
-    conf = confidence.reshape(-1)
+        valid &= mask
+    valid = valid.reshape(-1)
+    conf, err = confidence.reshape(-1), error.reshape(-1)
+    if not per_image and not bool(valid.any()):
+        raise ValueError(
+            f"{owner}: no valid pixel (mask false or error non-finite everywhere)"
+        )
     # a sum is NaN when any term is (or for inf - inf): a cheap screen before the exact check
-    if bool(conf.sum().isnan()) and bool((torch.isnan(conf) & valid.reshape(-1)).any()):
-        raise ValueError("confidence contains NaN at valid pixels")
+    if bool(conf.sum().isnan()) and bool((torch.isnan(conf) & valid).any()):
+        raise ValueError(f"{owner}: confidence contains NaN at valid pixels")
+    if bool(((err < 0) & valid).any()):
+        raise ValueError(f"{owner}: error must be >= 0 (an absolute error) at valid pixels")
     rows = torch.arange(num_images, dtype=torch.int32, device=conf.device).view(-1, 1)
-    image = torch.where(valid.reshape(num_images, -1), rows, num_images).view(-1)
-    return conf, error.reshape(-1), image, num_images
+    image = torch.where(valid.view(num_images, -1), rows, num_images).view(-1)
+    return conf, err, image, num_images
 
 
 def top_means(
@@ -124,16 +170,6 @@ def top_means(
     return torch.where(num_valid.unsqueeze(1) > 0, means, 0), num_valid, value_total
 
 
-def _require_valid(num_valid: Tensor) -> None:
-    if not bool((num_valid > 0).all()):
-        raise ValueError("no valid pixel (mask false or error non-finite everywhere)")
-
-
-def _check_threshold(threshold: float) -> None:
-    if not math.isfinite(threshold) or threshold < 0:
-        raise ValueError(f"threshold must be finite and >= 0, got {threshold}")
-
-
 def roc_curve(
     confidence: Tensor,
     error: Tensor,
@@ -161,15 +197,23 @@ def roc_curve(
     - ``"sort"``: the first ``n`` pixels of a stable descending sort (ties in input order).
 
     Args:
-        confidence: any shape, real; higher means more confident. NaN at a valid pixel raises.
-        error: absolute error, the shape of ``confidence``. Non-finite entries are invalid.
+        confidence: any shape, floating point; higher means more confident. NaN at a valid pixel
+            raises, and so does an integer or bool dtype (no cast: see the module docstring).
+        error: floating-point absolute error ``>= 0``, the shape of ``confidence``. Non-finite
+            entries are invalid.
         threshold: a pixel is wrong when ``error > threshold`` (the paper uses 1 px).
         densities: strictly increasing values in ``(0, 1]``; default 0.05, 0.10, ..., 1.00.
-        mask: optional bool, the shape of ``confidence``; false entries are invalid.
+        mask: optional bool tensor, the shape of ``confidence``; false entries are invalid.
         ties: ``"average"``, ``"include"`` or ``"sort"``.
 
     Returns:
         float64 tensor ``[D]`` of error rates in ``[0, 1]``, on the input's device.
+
+    Raises:
+        TypeError: a wrong dtype (``confidence`` or ``error`` not floating point, ``mask`` not
+            bool) or a non-numeric ``threshold`` / ``densities``.
+        ValueError: mismatched shapes, an empty input, no valid pixel, NaN confidence or negative
+            error at a valid pixel, or a bad ``threshold``, ``densities`` or ``ties``.
 
     Example:
         >>> conf = torch.tensor([0.9, 0.8, 0.3, 0.1])
@@ -177,13 +221,12 @@ def roc_curve(
         >>> roc_curve(conf, err, densities=[0.5, 1.0])
         tensor([0.0000, 0.2500], dtype=torch.float64)
     """
-    _check_threshold(threshold)
-    grid = _grid(densities, default_densities(confidence.device), name="densities",
+    owner = "roc_curve"
+    limit = real_parameter(owner, "threshold", threshold, at_least=0.0)
+    conf, err, image, num_images = as_images(owner, confidence, error, mask, per_image=False)
+    grid = _grid(owner, densities, default_densities(conf.device), name="densities",
                  low_open=True)
-    conf, err, image, num_images = as_images(confidence, error, mask, per_image=False)
-    wrong = err > threshold
-    rates, num_valid, _ = top_means(conf, wrong, image, num_images, grid, ties)
-    _require_valid(num_valid)
+    rates, _, _ = top_means(conf, err > limit, image, num_images, grid, ties)
     return rates[0]
 
 
@@ -193,15 +236,17 @@ def oracle_roc_curve(
     """The empirical optimum: :func:`roc_curve` of the oracle confidence ``-error``.
 
     Every correct pixel ranks first, so at ``n`` pixels the rate is ``max(0, n - N_ok) / n``;
-    computed from counts alone. Equals ``roc_curve(-error, error, ties="average")``.
+    computed from counts alone. Equals ``roc_curve(-error, error, ties="average")``; arguments
+    and errors as there.
     """
-    _check_threshold(threshold)
-    grid = _grid(densities, default_densities(error.device), name="densities", low_open=True)
-    _, err, image, _ = as_images(-error, error, mask, per_image=False)
+    owner = "oracle_roc_curve"
+    limit = real_parameter(owner, "threshold", threshold, at_least=0.0)
+    _, err, image, _ = as_images(owner, None, error, mask, per_image=False)
+    grid = _grid(owner, densities, default_densities(err.device), name="densities",
+                 low_open=True)
     valid = image == 0
-    _require_valid(valid.sum().view(1))
     total = float(valid.sum())
-    num_ok = float((valid & (err <= threshold)).sum())
+    num_ok = float((valid & (err <= limit)).sum())
     ranks = torch.floor(grid * total + 0.5).clamp(min=1, max=total)
     return (ranks - num_ok).clamp(min=0) / ranks
 
@@ -219,20 +264,31 @@ def auc(curve: Tensor, densities=None, *, convention: AucConvention = "densities
       when the last density is 1. A constant curve at ``eps`` gives ``eps``.
 
     Args:
-        curve: ``[..., D]`` values at ``densities``.
+        curve: ``[..., D]`` finite floating-point values at ``densities``.
         densities: the ``D`` densities; default 0.05, ..., 1.00.
         convention: ``"densities"`` or ``"from_zero"``.
 
     Returns:
         float64 tensor of shape ``curve.shape[:-1]``.
+
+    Raises:
+        TypeError: ``curve`` is not a floating-point tensor.
+        ValueError: ``curve`` is not finite or its last dimension does not match ``densities``,
+            or a bad ``densities`` or ``convention``.
     """
+    owner = "auc"
     if convention not in _CONVENTIONS:
-        raise ValueError(f"convention must be one of {_CONVENTIONS}, got {convention!r}")
-    grid = _grid(densities, default_densities(curve.device), name="densities", low_open=True)
+        raise ValueError(f"{owner}: convention must be one of {_CONVENTIONS}, got {convention!r}")
+    tensor_parameter(owner, "curve", curve)
+    grid = _grid(owner, densities, default_densities(curve.device), name="densities",
+                 low_open=True)
     if curve.shape[-1:] != grid.shape:
         raise ValueError(
-            f"curve has {tuple(curve.shape[-1:])} points but densities has {grid.numel()}"
+            f"{owner}: curve has {tuple(curve.shape[-1:])} points but densities has "
+            f"{grid.numel()}"
         )
+    if not bool(torch.isfinite(curve).all()):
+        raise ValueError(f"{owner}: curve must be finite")
     values = curve.double()
     if convention == "from_zero":
         values = torch.cat([values[..., :1], values], dim=-1)
@@ -245,18 +301,32 @@ def optimal_auc(error_rate):
 
     :math:`\mathrm{AUC}_{opt} = \epsilon + (1-\epsilon)\ln(1-\epsilon)`, the integral over
     ``[0, 1]`` of the oracle curve (zero up to density ``1 - eps``). Accepts a float (returns a
-    float) or a tensor. E.g. ``optimal_auc(0.1420) = 0.0106`` and ``optimal_auc(0.1337) =
-    0.0094`` (4 d.p., the paper's Table 1).
+    float) or a floating-point tensor (returns float64). E.g. ``optimal_auc(0.1420) = 0.0106``
+    and ``optimal_auc(0.1337) = 0.0094`` (4 d.p., the paper's Table 1).
+
+    Raises:
+        TypeError: ``error_rate`` is neither a real number nor a floating-point tensor.
+        ValueError: ``error_rate`` is NaN or outside ``[0, 1]``.
     """
-    if isinstance(error_rate, Tensor):
-        if bool(((error_rate < 0) | (error_rate > 1) | torch.isnan(error_rate)).any()):
-            raise ValueError("error_rate must lie in [0, 1]")
-        rest = 1 - error_rate.double()
-        return error_rate.double() + torch.xlogy(rest, rest)
-    eps = float(error_rate)
-    if not 0.0 <= eps <= 1.0:
-        raise ValueError(f"error_rate must lie in [0, 1], got {eps}")
+    eps = _error_rates("optimal_auc", error_rate)
+    if isinstance(eps, Tensor):
+        rest = 1 - eps
+        return eps + torch.xlogy(rest, rest)
     return eps + ((1 - eps) * math.log(1 - eps) if eps < 1.0 else 0.0)
+
+
+def _error_rates(owner: str, error_rate: object) -> Tensor | float:
+    """``error_rate`` checked to lie in ``[0, 1]``: a float64 tensor for a tensor, else a float."""
+    if isinstance(error_rate, Tensor):
+        tensor_parameter(owner, "error_rate", error_rate)
+        rates = error_rate.double()
+        if not bool(((rates >= 0) & (rates <= 1)).all()):  # NaN fails both
+            raise ValueError(f"{owner}: error_rate must lie in [0, 1], got {error_rate}")
+        return rates
+    eps = real_parameter(owner, "error_rate", error_rate)
+    if not 0.0 <= eps <= 1.0:
+        raise ValueError(f"{owner}: error_rate must lie in [0, 1], got {eps}")
+    return eps
 
 
 def oracle_auc(error_rate, densities=None, *, convention: AucConvention = "densities"):
@@ -269,24 +339,27 @@ def oracle_auc(error_rate, densities=None, *, convention: AucConvention = "densi
     :math:`[0, 1]`, which an oracle's grid AUC does not reach (its ratio would be up to 1.002).
 
     Args:
-        error_rate: full-density error rate(s) in ``[0, 1]``, float or tensor.
+        error_rate: full-density error rate(s) in ``[0, 1]``, float or floating-point tensor.
         densities, convention: as in :func:`auc`.
 
     Returns:
         float for a float, float64 tensor of ``error_rate``'s shape for a tensor.
 
+    Raises:
+        TypeError, ValueError: as in :func:`optimal_auc` and :func:`auc`.
+
     Example:
         >>> round(oracle_auc(0.5), 4), round(optimal_auc(0.5), 4)
-        (0.1653, 0.1534)
+        (0.1531, 0.1534)
     """
-    scalar = not isinstance(error_rate, Tensor)
-    eps = torch.as_tensor(error_rate, dtype=torch.float64)
-    if bool(((eps < 0) | (eps > 1) | torch.isnan(eps)).any()):
-        raise ValueError(f"error_rate must lie in [0, 1], got {error_rate}")
-    grid = _grid(densities, default_densities(eps.device), name="densities", low_open=True)
+    owner = "oracle_auc"
+    rates = _error_rates(owner, error_rate)
+    eps = torch.as_tensor(rates, dtype=torch.float64)
+    grid = _grid(owner, densities, default_densities(eps.device), name="densities",
+                 low_open=True)
     curve = (grid - (1 - eps.unsqueeze(-1))).clamp(min=0) / grid
     value = auc(curve, grid, convention=convention)
-    return float(value) if scalar else value
+    return value if isinstance(rates, Tensor) else float(value)
 
 
 def auc_ratio(optimal, achieved):
@@ -295,24 +368,47 @@ def auc_ratio(optimal, achieved):
     ``0 / 0`` (no error at all) gives 1. Floats in, float out; tensors in, tensor out.
 
     Raises:
-        ValueError: a NaN, infinite or negative AUC, or an optimum above the achieved AUC
-            (impossible when both cover the same densities: swapped arguments, or an optimum
-            from another convention).
+        TypeError: an AUC that is neither a real number nor a floating-point tensor.
+        ValueError: a NaN, infinite or negative AUC, shapes that do not broadcast, or an optimum
+            above the achieved AUC (impossible when both cover the same densities: swapped
+            arguments, or an optimum from another convention).
     """
+    owner = "auc_ratio"
     as_tensor = isinstance(optimal, Tensor) or isinstance(achieved, Tensor)
-    opt = torch.as_tensor(optimal, dtype=torch.float64)
-    got = torch.as_tensor(achieved, dtype=torch.float64, device=opt.device)
-    if not bool((torch.isfinite(opt) & torch.isfinite(got)).all()):
-        raise ValueError(f"AUCs must be finite, got optimal={optimal}, achieved={achieved}")
-    if bool(((opt < 0) | (got < 0)).any()):
-        raise ValueError(f"AUCs must be >= 0, got optimal={optimal}, achieved={achieved}")
+    opt, got = (_auc_values(owner, name, value)
+                for name, value in (("optimal", optimal), ("achieved", achieved)))
+    got = got.to(opt.device)
+    try:
+        torch.broadcast_shapes(opt.shape, got.shape)
+    except RuntimeError as exc:
+        raise ValueError(
+            f"{owner}: optimal of shape {tuple(opt.shape)} and achieved of shape "
+            f"{tuple(got.shape)} do not broadcast"
+        ) from exc
+    if not bool(torch.isfinite(opt).all() & torch.isfinite(got).all()):
+        raise ValueError(
+            f"{owner}: AUCs must be finite, got optimal={optimal}, achieved={achieved}"
+        )
+    if bool((opt < 0).any() | (got < 0).any()):
+        raise ValueError(f"{owner}: AUCs must be >= 0, got optimal={optimal}, achieved={achieved}")
     if bool((opt > got * (1 + 1e-9) + 1e-12).any()):
         raise ValueError(
-            f"the optimal AUC cannot exceed the achieved one, got optimal={optimal}, "
+            f"{owner}: the optimal AUC cannot exceed the achieved one, got optimal={optimal}, "
             f"achieved={achieved} (swapped arguments, or AUCs over different densities?)"
         )
     ratio = torch.where(got > 0, opt / got.clamp(min=1e-300), torch.ones_like(opt))
     return ratio if as_tensor else float(ratio)
+
+
+def _auc_values(owner: str, name: str, value: object) -> Tensor:
+    """An AUC argument of :func:`auc_ratio` as float64: a real number or a float tensor."""
+    if isinstance(value, Tensor):
+        return tensor_parameter(owner, name, value).double()
+    # not finite-checked here: auc_ratio's message names both AUCs
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{owner}: {name} must be a real number or a floating-point tensor, "
+                        f"got {type(value).__name__}")
+    return torch.tensor(float(value), dtype=torch.float64)
 
 
 def sparsification_curve(
@@ -335,14 +431,24 @@ def sparsification_curve(
 
     Returns:
         float64 tensor ``[F]``.
+
+    Raises:
+        TypeError, ValueError: as in :func:`roc_curve` (``fractions`` for ``densities``); in
+            particular ``ValueError`` when no pixel is valid.
     """
-    grid = _grid(fractions, default_fractions(confidence.device), name="fractions",
+    owner = "sparsification_curve"
+    conf, err, image, num_images = as_images(owner, confidence, error, mask, per_image=False)
+    grid = _grid(owner, fractions, default_fractions(conf.device), name="fractions",
                  low_open=False)
-    conf, err, image, num_images = as_images(confidence, error, mask, per_image=False)
+    return _sparsification(conf, err, image, num_images, grid, ties)
+
+
+def _sparsification(
+    conf: Tensor, err: Tensor, image: Tensor, num_images: int, grid: Tensor, ties: str
+) -> Tensor:
+    """:func:`sparsification_curve` of :func:`as_images`' output (one image)."""
     value = torch.where(image < num_images, err.double(), 0)  # no inf / NaN in the sums
-    means, num_valid, _ = top_means(conf, value, image, num_images, 1 - grid, ties)
-    _require_valid(num_valid)
-    return means[0]
+    return top_means(conf, value, image, num_images, 1 - grid, ties)[0][0]
 
 
 def ause(
@@ -368,15 +474,19 @@ def ause(
 
     Returns:
         float64 scalar tensor.
+
+    Raises:
+        TypeError, ValueError: as in :func:`sparsification_curve`.
     """
-    grid = _grid(fractions, default_fractions(confidence.device), name="fractions",
+    owner = "ause"
+    conf, err, image, num_images = as_images(owner, confidence, error, mask, per_image=False)
+    grid = _grid(owner, fractions, default_fractions(conf.device), name="fractions",
                  low_open=False)
-    curve = sparsification_curve(confidence, error, fractions=grid, mask=mask)
-    oracle = sparsification_curve(-error, error, fractions=grid, mask=mask)
+    curve = _sparsification(conf, err, image, num_images, grid, "average")
+    oracle = _sparsification(-err, err, image, num_images, grid, "average")
     gap = curve - oracle
     if normalize:
-        valid = torch.isfinite(error) if mask is None else torch.isfinite(error) & mask.bool()
-        mean_error = error.double()[valid].mean()
+        mean_error = err[image < num_images].double().mean()
         gap = torch.where(mean_error > 0, gap / mean_error.clamp(min=1e-300),
                           torch.zeros_like(gap))
     return torch.trapezoid(gap, grid)

@@ -16,11 +16,11 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
+from focused_loss._checks import int_parameter, real_parameter
 from focused_loss.metrics._ranking import density_ranks
 from focused_loss.metrics.confidence import (
     _CONVENTIONS,
     AucConvention,
-    _check_threshold,
     _grid,
     as_images,
     auc,
@@ -183,8 +183,11 @@ class ConfidenceEvaluator(_SummedState):
     Shape:
         ``update(confidence, error, mask=None)``: ``[H, W]`` is one image; a tensor with 3 or
         more dimensions is a batch whose leading dimension indexes images (``[1, H, W]``,
-        ``[B, H, W]``, ``[B, 1, H, W]``). ``confidence`` in ``[0, 1]`` (higher = more
-        confident), ``error = |prediction - target|`` (non-finite = invalid), ``mask`` bool.
+        ``[B, H, W]``, ``[B, 1, H, W]``). ``confidence`` floating point in ``[0, 1]`` (higher =
+        more confident; integer dtypes raise ``TypeError``, as in every metric: the logit
+        binning needs floats), ``error = |prediction - target|`` floating point, ``>= 0``
+        (non-finite = invalid), ``mask`` bool. Checks and errors as in :func:`roc_curve`,
+        except that an image without a valid pixel is skipped with a warning.
 
     Example:
         >>> ev = ConfidenceEvaluator(threshold=1.0)
@@ -205,15 +208,16 @@ class ConfidenceEvaluator(_SummedState):
         device: torch.device | str | None = None,
     ) -> None:
         super().__init__(device)
-        _check_threshold(threshold)
+        owner = "ConfidenceEvaluator"
+        self.threshold = real_parameter(owner, "threshold", threshold, at_least=0.0)
         if convention not in _CONVENTIONS:
-            raise ValueError(f"convention must be one of {_CONVENTIONS}, got {convention!r}")
-        if num_bins < 1:
-            raise ValueError(f"num_bins must be >= 1, got {num_bins}")
-        self.threshold = float(threshold)
-        self.densities = _grid(densities, default_densities(), name="densities", low_open=True)
+            raise ValueError(
+                f"{owner}: convention must be one of {_CONVENTIONS}, got {convention!r}"
+            )
+        self.num_bins = int_parameter(owner, "num_bins", num_bins, at_least=1)
+        self.densities = _grid(owner, densities, default_densities(), name="densities",
+                               low_open=True)
         self.convention = convention
-        self.num_bins = int(num_bins)
 
     def _config(self) -> dict[str, Tensor]:
         return {
@@ -244,11 +248,12 @@ class ConfidenceEvaluator(_SummedState):
     @torch.no_grad()
     def update(self, confidence: Tensor, error: Tensor, mask: Tensor | None = None) -> None:
         """Add one image (``[H, W]``) or a batch (leading dimension = images)."""
-        conf, err, image, num_images = as_images(confidence, error, mask, per_image=True)
+        owner = "ConfidenceEvaluator.update"
+        conf, err, image, num_images = as_images(owner, confidence, error, mask, per_image=True)
         valid = image < num_images
         outside = (conf < 0) | (conf > 1)
         if bool(outside.any()) and bool(outside.logical_and_(valid).any()):
-            raise ValueError("ConfidenceEvaluator needs confidence in [0, 1] at valid pixels")
+            raise ValueError(f"{owner}: confidence must lie in [0, 1] at valid pixels")
         bins = self.bin_index(conf)
         state = self._ensure_state(conf.device)
         grid = self.densities.to(conf.device)
@@ -348,7 +353,7 @@ class RegressionEvaluator(_SummedState):
         device: torch.device | str | None = None,
     ) -> None:
         super().__init__(device)
-        self.thresholds = check_thresholds(thresholds)
+        self.thresholds = check_thresholds("RegressionEvaluator", thresholds)
 
     def _config(self) -> dict[str, Tensor]:
         return {"thresholds": torch.tensor(self.thresholds, dtype=torch.float64)}
@@ -364,8 +369,8 @@ class RegressionEvaluator(_SummedState):
     @torch.no_grad()
     def update(self, pred: Tensor, target: Tensor, mask: Tensor | None = None) -> None:
         """Add one image (``[H, W]``) or a batch (leading dimension = images)."""
-        num_images = pred.shape[0] if pred.ndim >= 3 else 1
-        error, valid = absolute_errors(pred, target, mask, num_images=num_images)
+        error, valid, num_images = absolute_errors("RegressionEvaluator.update", pred, target,
+                                                   mask, per_image=True)
         state = self._ensure_state(pred.device)
         count = valid.sum(1).double()
         seen = count > 0

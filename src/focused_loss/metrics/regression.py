@@ -2,18 +2,25 @@
 
 from __future__ import annotations
 
-import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 import torch
 from torch import Tensor
 
+from focused_loss._checks import real_parameter, tensor_parameter
 
-def check_thresholds(thresholds: Sequence[float]) -> tuple[float, ...]:
-    values = tuple(float(t) for t in thresholds)
-    if not values or any(not math.isfinite(t) or t < 0 for t in values):
-        raise ValueError(f"thresholds must be a non-empty sequence of finite values >= 0, "
-                         f"got {thresholds!r}")
+
+def check_thresholds(owner: str, thresholds: Sequence[float]) -> tuple[float, ...]:
+    """``thresholds`` as a non-empty tuple of finite floats ``>= 0``."""
+    if isinstance(thresholds, Tensor):
+        thresholds = thresholds.tolist()
+    if isinstance(thresholds, (str, bytes)) or not isinstance(thresholds, Iterable):
+        # A string is a sequence too: "13" would silently become (1.0, 3.0).
+        raise TypeError(f"{owner}: thresholds must be a sequence of numbers, got {thresholds!r}")
+    values = tuple(real_parameter(owner, f"thresholds[{i}]", t, at_least=0.0)
+                   for i, t in enumerate(thresholds))
+    if not values:
+        raise ValueError(f"{owner}: thresholds must name at least one threshold")
     return values
 
 
@@ -23,29 +30,36 @@ def bad_key(threshold: float) -> str:
 
 
 def absolute_errors(
-    pred: Tensor, target: Tensor, mask: Tensor | None, *, num_images: int
-) -> tuple[Tensor, Tensor]:
-    """``(|pred - target|, valid)`` as ``[num_images, pixels]``; invalid entries hold 0.
+    owner: str, pred: Tensor, target: Tensor, mask: Tensor | None, *, per_image: bool
+) -> tuple[Tensor, Tensor, int]:
+    """The regression metrics' one check of their inputs: ``(|pred - target|, valid, B)``, the
+    first two as ``[B, pixels]`` with 0 at invalid entries.
 
-    Valid means ``mask`` (if given) and a finite target, the masking of the losses.
+    Valid means ``mask`` (if given) and a finite target, the masking of the losses. With
+    ``per_image`` a tensor of 3 or more dimensions is a batch of ``B`` images (its leading
+    dimension), else ``B = 1``. Dtypes as in :mod:`~focused_loss.metrics.confidence`: ``pred`` and
+    ``target`` floating point, ``mask`` bool, else ``TypeError``.
     """
-    if not isinstance(pred, Tensor) or not isinstance(target, Tensor):
-        raise ValueError("pred and target must be tensors")
+    tensor_parameter(owner, "pred", pred)
+    tensor_parameter(owner, "target", target)
     if pred.shape != target.shape:
-        raise ValueError(f"pred and target must have the same shape, got {tuple(pred.shape)} "
-                         f"and {tuple(target.shape)}")
-    if mask is not None and mask.shape != pred.shape:
-        raise ValueError(f"mask must have the shape of pred {tuple(pred.shape)}, "
-                         f"got {tuple(mask.shape)}")
+        raise ValueError(f"{owner}: pred and target must have the same shape, got "
+                         f"{tuple(pred.shape)} and {tuple(target.shape)}")
+    if mask is not None:
+        tensor_parameter(owner, "mask", mask, kind="bool")
+        if mask.shape != pred.shape:
+            raise ValueError(f"{owner}: mask must have the shape of pred {tuple(pred.shape)}, "
+                             f"got {tuple(mask.shape)}")
     if pred.numel() == 0:
-        raise ValueError("pred and target are empty")
+        raise ValueError(f"{owner}: pred and target are empty")
+    num_images = pred.shape[0] if per_image and pred.ndim >= 3 else 1
     valid = torch.isfinite(target)
     if mask is not None:
-        valid = valid & mask.to(torch.bool)
+        valid = valid & mask
     if bool((~torch.isfinite(pred) & valid).any()):
-        raise ValueError("pred is not finite at valid pixels")
+        raise ValueError(f"{owner}: pred is not finite at valid pixels")
     error = torch.where(valid, (pred.double() - torch.where(valid, target, 0).double()).abs(), 0)
-    return error.reshape(num_images, -1), valid.reshape(num_images, -1)
+    return error.reshape(num_images, -1), valid.reshape(num_images, -1), num_images
 
 
 def regression_metrics(
@@ -57,7 +71,9 @@ def regression_metrics(
     """EPE and bad-t rates pooled over all valid pixels of the input.
 
     A pixel is valid where ``mask`` is true (when given) and ``target`` is finite (inf / NaN
-    ground truth is "unknown"). ``pred`` must be finite at valid pixels.
+    ground truth is "unknown"). ``pred`` must be finite at valid pixels. ``pred`` and ``target``
+    must be floating-point tensors of one shape and ``mask`` a bool tensor of that shape: other
+    dtypes raise ``TypeError`` (integer data is not cast, as in every metric).
 
     Returns a dict with ``"epe"`` (mean ``|pred - target|``), ``"bad{t}"`` for each threshold
     (fraction of valid pixels with ``|pred - target| > t``, keys ``"bad1.0"``, ``"bad3.0"``,
@@ -69,11 +85,12 @@ def regression_metrics(
         {'epe': 1.5, 'bad1.0': 0.3333333333333333, 'bad3.0': 0.3333333333333333, \
 'bad5.0': 0.0, 'num_valid': 3}
     """
-    limits = check_thresholds(thresholds)
-    error, valid = absolute_errors(pred, target, mask, num_images=1)
+    owner = "regression_metrics"
+    limits = check_thresholds(owner, thresholds)
+    error, valid, _ = absolute_errors(owner, pred, target, mask, per_image=False)
     count = int(valid.sum())
     if count == 0:
-        raise ValueError("no valid pixel (mask false or target non-finite everywhere)")
+        raise ValueError(f"{owner}: no valid pixel (mask false or target non-finite everywhere)")
     result = {"epe": float(error.sum()) / count}
     for t in limits:
         result[bad_key(t)] = float((error > t).sum()) / count
