@@ -43,6 +43,7 @@ __all__ = [
     "build_dataset",
     "build_loss",
     "build_model",
+    "parse_difficulty",
     "uses_confidence",
 ]
 
@@ -168,7 +169,15 @@ def _root(data: DataConfig) -> str:
     return data.root
 
 
-def _difficulty(text: str) -> str | float:
+def parse_difficulty(text: str) -> str | float:
+    """``data.difficulty`` (a preset name or a level in [0, 1], kept as text by the config) as
+    :class:`~focused_stereo.flying_shapes.FlyingShapes` takes it.
+
+    Training and evaluation both build FlyingShapes from a config; one parser keeps them agreeing.
+
+    Raises:
+        ConfigError: neither a preset name nor a number in [0, 1].
+    """
     if text in available_difficulties():
         return text
     try:
@@ -189,7 +198,7 @@ _DATASETS: dict[str, DatasetFactory] = {
         length=data.val_length if validation else data.length,
         size=data.size,
         max_disparity=data.max_disparity,
-        difficulty=_difficulty(data.difficulty),
+        difficulty=parse_difficulty(data.difficulty),
         seed=seed,
         transform=transform,
     ),

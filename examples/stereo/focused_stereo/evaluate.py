@@ -34,7 +34,7 @@ from torch.utils.data import Dataset
 from tqdm import tqdm
 
 from focused_loss.metrics import ConfidenceEvaluator
-from focused_stereo.build import uses_confidence
+from focused_stereo.build import parse_difficulty, uses_confidence
 from focused_stereo.checkpoint import load_model
 from focused_stereo.config import TrainConfig
 from focused_stereo.datasets import KITTI2015, FlyingThings3D, Middlebury2014, StereoSample
@@ -89,7 +89,7 @@ _TEST_SETS: dict[str, TestSetFactory] = {
         length=cfg.data.val_length,
         size=cfg.data.size,
         max_disparity=cfg.data.max_disparity,
-        difficulty=cfg.data.difficulty,
+        difficulty=parse_difficulty(cfg.data.difficulty),
         seed=cfg.train.seed,
     ),
     "flyingthings3d": lambda root, cfg: FlyingThings3D(

@@ -21,6 +21,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
+from focused_loss.metrics.regression import absolute_errors
+
 __all__ = ["DisparityEvaluator", "d1_outliers", "metric_key"]
 
 
@@ -121,12 +123,14 @@ class DisparityEvaluator:
         if prediction.shape != target.shape:
             raise ValueError(f"prediction {tuple(prediction.shape)} and target "
                              f"{tuple(target.shape)} differ in shape")
-        pred = _as_batch(prediction).double()
         gt = _as_batch(target).double()
-        mask = torch.ones_like(gt, dtype=torch.bool) if valid is None else _as_batch(valid).bool()
-        # Zero the error outside the mask before any comparison, so invalid (inf, nan) ground
-        # truth never reaches a sum.
-        error = torch.where(mask, (pred - gt).abs(), torch.zeros_like(gt))
+        # The core's validity rule (``valid`` and a finite target), so this evaluator and
+        # focused_loss.metrics.RegressionEvaluator count the same pixels; the error is 0 elsewhere.
+        error, mask, _ = absolute_errors(
+            "DisparityEvaluator", prediction, target, None if valid is None else valid.bool(),
+            per_image=False,
+        )
+        error, mask = error.reshape(gt.shape), mask.reshape(gt.shape)
         gt_safe = torch.where(mask, gt, torch.zeros_like(gt))
         weight = mask.double()
         d1 = d1_outliers(error, gt_safe, abs_threshold=self.d1_abs, rel_threshold=self.d1_rel)
