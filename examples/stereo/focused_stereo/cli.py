@@ -3,7 +3,8 @@
 Every subcommand has ``--help``. Errors caused by the input (a bad argument, a missing or damaged
 checkpoint, an unknown config key or preset, a dataset folder without the expected layout, a path
 that cannot be written...) print one line, ``focused-stereo <command>: error: <what and where>``,
-and exit with code 2; files written before (checkpoints, logs, reports) are left as they were.
+and exit with code 2; files written before (checkpoints, logs, reports) are left as they were. A
+dataset's expected folder tree follows that line, indented.
 Ctrl-C prints ``focused-stereo <command>: interrupted`` and exits with code 130.
 """
 
@@ -12,6 +13,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+import textwrap
 from collections.abc import Callable, Sequence
 from importlib import metadata
 from pathlib import Path
@@ -27,9 +29,13 @@ __all__ = ["build_parser", "main"]
 _Number = TypeVar("_Number", int, float)
 
 
-def _one_line(error: BaseException) -> str:
-    """A message on one line (dataset errors carry the expected tree on further lines)."""
-    return " ".join(part.strip() for part in str(error).splitlines() if part.strip())
+def _report(prog: str, error: BaseException) -> None:
+    """``<prog>: error: <first line>`` on stderr. Further lines (a dataset error's expected tree)
+    follow indented: joined into the error line, the tree would be unreadable."""
+    first, _, rest = str(error).strip().partition("\n")
+    print(f"{prog}: error: {first.strip()}", file=sys.stderr)
+    if rest.strip():
+        print(textwrap.indent(rest.rstrip(), "  "), file=sys.stderr)
 
 
 def _interrupted(error: BaseException) -> bool:
@@ -105,10 +111,15 @@ def _folder(text: str) -> Path:
 
 # -- train -----------------------------------------------------------------------------------
 def _train(args: argparse.Namespace) -> int:
-    from focused_stereo.config import load_config
+    import yaml
+
+    from focused_stereo.config import config_to_dict, load_config
     from focused_stereo.train import train
 
     cfg = load_config(args.config, overrides=args.set)
+    if args.print_config:  # the YAML of save_config, which writes run_dir/config.yaml
+        print(yaml.safe_dump(config_to_dict(cfg), sort_keys=False), end="")
+        return 0
     run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / Path(args.config).stem
     result = train(cfg, run_dir, resume=args.resume, progress=_progress(args))
     summary = ", ".join(f"{k}={v:.4g}" for k, v in result.metrics.items())
@@ -286,6 +297,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run folder (default: runs/<config name>)")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --run-dir from its last checkpoint")
+    p.add_argument("--print-config", action="store_true",
+                   help="print the resolved config (preset or file, then --set) as YAML and "
+                        "exit without training")
     _common(p, device=False)
     p.set_defaults(func=_train)
 
@@ -333,7 +347,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Predict the disparity (and confidence) of one rectified pair. Writes "
                     "<left>_disparity.pfm (pixels), <left>_disparity.png (colour) and "
                     "<left>_confidence.png (grey, white = confident) into --out.")
-    p.add_argument("--checkpoint", required=True, metavar="CKPT")
+    p.add_argument("--checkpoint", required=True, metavar="CKPT",
+                   help="checkpoint of the model (written by train, e.g. RUN/checkpoints/last.pt)")
     p.add_argument("left", metavar="LEFT", help="left image file")
     p.add_argument("right", metavar="RIGHT", help="right image file")
     p.add_argument("--out", type=_folder, required=True, metavar="DIR", help="output folder")
@@ -420,7 +435,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise _ArgumentError(f"focused-stereo {args.command}",
                                  f"unrecognized arguments: {' '.join(unknown)}")
     except _ArgumentError as error:
-        print(f"{error.prog}: error: {_one_line(error)}", file=sys.stderr)
+        _report(error.prog, error)
         return 2
     command = f"focused-stereo {args.command}"
     threads = torch.get_num_threads()
@@ -437,7 +452,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 130
         if not isinstance(error, (UserError, OSError)):
             raise  # a bug: its traceback is what to report
-        print(f"{command}: error: {_one_line(error)}", file=sys.stderr)
+        _report(command, error)
         return 2
     finally:
         torch.set_num_threads(threads)  # main() may be called in-process (tests, notebooks)

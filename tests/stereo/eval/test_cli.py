@@ -212,7 +212,11 @@ def test_dataset_root_with_the_wrong_layout(runs, tmp_path, capsys, dataset):
     root.mkdir()
     assert main(["evaluate", "--checkpoint", str(_checkpoint(runs, "focused")), "--dataset",
                  dataset, "--root", str(root), "--out", str(tmp_path / "o")]) == 2
-    assert str(root) in _one_line_error(capsys, "evaluate")
+    # one line for the error, then the expected tree, indented, on the lines below
+    err = capsys.readouterr().err
+    first, *tree = err.rstrip().splitlines()
+    assert first.startswith("focused-stereo evaluate: error: ") and str(root) in err
+    assert tree and all(line.startswith("  ") for line in tree)
 
 
 def test_dataset_without_root_or_unknown(runs, tmp_path, capsys):
