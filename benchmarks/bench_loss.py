@@ -78,6 +78,8 @@ def main() -> None:
     target = torch.randn(shape, generator=gen).mul_(10)
     mask = torch.rand(shape, generator=gen) > 0.2
     focused = FocusedL1(variance=LinearVariance(k=4.0, a=5.0), prior=PowerPrior(gamma=1.0))
+    paper = FocusedL1(variance=LinearVariance(k=4.0, a=5.0), prior=PowerPrior(gamma=1.0),
+                      logit_penalty=0.0)  # the paper's loss: what the default ridge costs
     gaussian = nn.GaussianNLLLoss()
 
     cases = {
@@ -86,6 +88,8 @@ def main() -> None:
             lambda: focused(pred, target, logits=logits, mask=mask), [pred, logits]),
         "FocusedL1 (logits, no mask)": (
             lambda: focused(pred, target, logits=logits), [pred, logits]),
+        "FocusedL1 (logits, mask), penalty 0": (
+            lambda: paper(pred, target, logits=logits, mask=mask), [pred, logits]),
         "naive torch ops (logits, mask)": (
             lambda: naive_focused_l1(pred, target, logits, mask), [pred, logits]),
         "nn.GaussianNLLLoss (no mask)": (lambda: gaussian(pred, target, var), [pred, var]),
