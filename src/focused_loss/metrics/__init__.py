@@ -2,7 +2,8 @@
 
 Per-image curves (:func:`roc_curve`, :func:`sparsification_curve`) are exact and tie-aware;
 :class:`ConfidenceEvaluator` and :class:`RegressionEvaluator` accumulate a dataset in fixed memory
-and merge across processes. Only ``torch`` is required.
+and merge across processes. Only ``torch`` is required; ``focused_loss.metrics.tm`` offers
+them as ``torchmetrics`` metrics and is not imported here, as it needs ``torchmetrics``.
 """
 
 from focused_loss.metrics.confidence import (

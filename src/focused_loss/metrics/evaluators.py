@@ -11,7 +11,7 @@ in ``num_skipped``; they never contribute a NaN.
 from __future__ import annotations
 
 import warnings
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 from torch import Tensor
@@ -62,6 +62,13 @@ class _SummedState:
     def reset(self) -> None:
         """Forget every image seen."""
         self._state = None
+
+    def compute(self) -> Mapping[str, float | int | list[float]]:  # each evaluator's own
+        raise NotImplementedError
+
+    def scalars(self) -> dict[str, float | int]:
+        """The entries of :meth:`compute` that are single numbers (no lists), e.g. for a logger."""
+        return {k: v for k, v in self.compute().items() if isinstance(v, (float, int))}
 
     def state_dict(self) -> dict[str, Tensor]:
         """The sums (float64 tensors on :attr:`device`) plus the settings they depend on."""

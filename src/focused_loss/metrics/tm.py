@@ -1,0 +1,111 @@
+"""The dataset evaluators as :class:`torchmetrics.Metric` objects, for Lightning and DDP.
+
+Needs ``torchmetrics`` (``pip install "focused-loss[torchmetrics]"``), which is why
+:mod:`focused_loss.metrics` does not import this module. Each metric registers its evaluator's
+summed float64 state tensors as its own states with ``dist_reduce_fx="sum"``, so torchmetrics
+syncs, merges and resets them, and it delegates ``update`` and ``compute`` to the evaluator, which
+stays the one formula of record. ``compute()`` returns only scalar tensors, so
+``self.log_dict(metric.compute())`` works in a ``LightningModule``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, Generic, TypeVar
+
+import torch
+from torch import Tensor
+from torchmetrics import Metric
+
+from focused_loss.metrics.confidence import AucConvention
+from focused_loss.metrics.evaluators import ConfidenceEvaluator, RegressionEvaluator, _SummedState
+
+__all__ = ["ConfidenceAUC", "RegressionMetrics"]
+
+_Evaluator = TypeVar("_Evaluator", bound=_SummedState)
+
+
+class _EvaluatorMetric(Metric, Generic[_Evaluator]):
+    """A Metric whose states are the sums of an evaluator."""
+
+    is_differentiable = False
+    full_state_update = False  # states add up, so forward() can merge a batch's into the total
+
+    def __init__(self, evaluator: _Evaluator, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self._evaluator = evaluator
+        zero = evaluator._zero_state(torch.device("cpu"))
+        self._state_names = tuple(zero)
+        for name, default in zero.items():
+            self.add_state(name, default=default, dist_reduce_fx="sum")
+
+    def _bound(self) -> _Evaluator:
+        """The evaluator, working on this metric's current state tensors.
+
+        Rebound on every call because reset, sync and merge replace the tensors; the evaluator's
+        ``update`` adds to them in place.
+        """
+        self._evaluator._state = {name: getattr(self, name) for name in self._state_names}
+        return self._evaluator
+
+    def compute(self) -> dict[str, Tensor]:
+        """The evaluator's :meth:`~ConfidenceEvaluator.scalars`, as float64 scalar tensors."""
+        return {key: torch.tensor(value, dtype=torch.float64, device=self.device)
+                for key, value in self._bound().scalars().items()}
+
+    def merge_state(self, incoming_state: dict[str, Any] | Metric) -> None:
+        # torchmetrics compares only the classes; sums under other settings must not be added
+        if isinstance(incoming_state, _EvaluatorMetric):
+            self._evaluator._check_config(incoming_state._evaluator._config())
+        super().merge_state(incoming_state)
+
+
+class ConfidenceAUC(_EvaluatorMetric[ConfidenceEvaluator]):
+    """:class:`~focused_loss.metrics.ConfidenceEvaluator` as a :class:`torchmetrics.Metric`.
+
+    ``compute()`` returns a dict of scalar tensors: the evaluator's ``compute()`` without its
+    lists (``auc_avr``, ``auc_opt``, ``ratio``, ``error_rate``, ..., ``num_images``); for the
+    curves use the evaluator itself. Like the evaluator it raises ``RuntimeError`` before any
+    image with a valid pixel, which includes ``forward()`` on a batch without one.
+
+    Args:
+        threshold, densities, convention, num_bins: as for ``ConfidenceEvaluator``.
+        kwargs: passed to :class:`torchmetrics.Metric` (``compute_on_cpu``, ``sync_on_compute``,
+            ...).
+    """
+
+    def __init__(
+        self,
+        threshold: float = 1.0,
+        *,
+        densities: Sequence[float] | Tensor | None = None,
+        convention: AucConvention = "densities",
+        num_bins: int = 65536,
+        **kwargs: Any,
+    ) -> None:
+        evaluator = ConfidenceEvaluator(threshold, densities=densities, convention=convention,
+                                        num_bins=num_bins)
+        super().__init__(evaluator, **kwargs)
+
+    def update(self, confidence: Tensor, error: Tensor, mask: Tensor | None = None) -> None:
+        """As :meth:`ConfidenceEvaluator.update`."""
+        self._bound().update(confidence, error, mask)
+
+
+class RegressionMetrics(_EvaluatorMetric[RegressionEvaluator]):
+    """:class:`~focused_loss.metrics.RegressionEvaluator` as a :class:`torchmetrics.Metric`.
+
+    ``compute()`` returns the evaluator's ``compute()`` (``epe``, ``bad{t}``, their per-image
+    means and the counts) as scalar tensors; it raises ``RuntimeError`` before any valid pixel.
+
+    Args:
+        thresholds: the bad-``t`` thresholds, as for ``RegressionEvaluator``.
+        kwargs: passed to :class:`torchmetrics.Metric`.
+    """
+
+    def __init__(self, thresholds: Sequence[float] = (1.0, 3.0, 5.0), **kwargs: Any) -> None:
+        super().__init__(RegressionEvaluator(thresholds), **kwargs)
+
+    def update(self, pred: Tensor, target: Tensor, mask: Tensor | None = None) -> None:
+        """As :meth:`RegressionEvaluator.update`."""
+        self._bound().update(pred, target, mask)

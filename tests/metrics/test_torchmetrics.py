@@ -1,0 +1,138 @@
+"""The torchmetrics wrappers of focused_loss.metrics.tm against the evaluators they delegate to."""
+
+import importlib
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from focused_loss.metrics import ConfidenceEvaluator, RegressionEvaluator
+
+
+@pytest.fixture
+def tm():
+    pytest.importorskip("torchmetrics")
+    return importlib.import_module("focused_loss.metrics.tm")
+
+
+def _batch(seed, num_images=6, size=12):
+    generator = torch.Generator().manual_seed(seed)
+    error = 3.0 * torch.rand(num_images, 1, size, size, generator=generator)
+    noise = torch.rand(num_images, 1, size, size, generator=generator)
+    confidence = torch.sigmoid(1.5 - error + 2.0 * noise)
+    mask = torch.rand(num_images, 1, size, size, generator=generator) > 0.2
+    return confidence, error, mask
+
+
+def _floats(result):
+    return {key: float(value) for key, value in result.items()}
+
+
+@pytest.fixture(params=["confidence", "regression"])
+def pair(request, tm):
+    """A metric, its evaluator under the same settings, and matching (input, target, mask)."""
+    confidence, error, mask = _batch(0)
+    if request.param == "confidence":
+        return (lambda: tm.ConfidenceAUC(threshold=1.0, num_bins=512),
+                lambda: ConfidenceEvaluator(threshold=1.0, num_bins=512),
+                (confidence, error, mask))
+    return (lambda: tm.RegressionMetrics((1.0, 2.0)), lambda: RegressionEvaluator((1.0, 2.0)),
+            (error, confidence, mask))
+
+
+def test_equals_evaluator(pair):
+    make_metric, make_evaluator, data = pair
+    metric, evaluator = make_metric(), make_evaluator()
+    for i in range(0, 6, 2):  # several updates
+        metric.update(*(x[i:i + 2] for x in data))
+    evaluator.update(*data)
+    assert _floats(metric.compute()) == pytest.approx(evaluator.scalars(), rel=1e-12, abs=1e-15)
+
+
+def test_compute_gives_scalar_tensors(pair):
+    make_metric, _, data = pair
+    metric = make_metric()
+    metric.update(*data)
+    result = metric.compute()
+    assert result
+    assert all(isinstance(v, torch.Tensor) and v.ndim == 0 and v.is_floating_point()
+               for v in result.values())
+
+
+@pytest.mark.parametrize("how", ["merge_state", "reduce_states"])
+def test_halves_merge_to_whole(pair, how):
+    make_metric, _, data = pair
+    whole, first, second = make_metric(), make_metric(), make_metric()
+    whole.update(*data)
+    first.update(*(x[:3] for x in data))
+    second.update(*(x[3:] for x in data))
+    if how == "merge_state":
+        first.merge_state(second)
+    else:  # what a dist sync does with dist_reduce_fx="sum"
+        first._reduce_states(second.metric_state)
+    assert _floats(first.compute()) == pytest.approx(_floats(whole.compute()), rel=1e-12,
+                                                     abs=1e-15)
+
+
+def test_states_are_the_evaluators_sums_reduced_by_sum(tm):
+    from torchmetrics.utilities.data import dim_zero_sum
+
+    metric, evaluator = tm.ConfidenceAUC(), ConfidenceEvaluator()
+    sums = set(evaluator.state_dict()) - set(evaluator._config())
+    assert set(metric.metric_state) == sums
+    assert all(metric._reductions[name] is dim_zero_sum for name in sums)
+
+
+def test_merge_refuses_other_settings(tm):
+    confidence, error, mask = _batch(1)
+    first, second = tm.ConfidenceAUC(threshold=1.0), tm.ConfidenceAUC(threshold=2.0)
+    first.update(confidence, error, mask)
+    second.update(confidence, error, mask)
+    with pytest.raises(ValueError, match="threshold"):
+        first.merge_state(second)
+
+
+@pytest.mark.filterwarnings("ignore:The ``compute`` method .* before the ``update``")
+def test_reset(pair):
+    make_metric, _, data = pair
+    metric, fresh = make_metric(), make_metric()
+    metric.update(*(x[:3] for x in data))
+    metric.reset()
+    with pytest.raises(RuntimeError, match="no image"):
+        metric.compute()
+    metric.update(*data)
+    fresh.update(*data)
+    assert _floats(metric.compute()) == _floats(fresh.compute())
+
+
+def test_forward_gives_batch_value_and_accumulates(pair):
+    make_metric, make_evaluator, data = pair
+    metric, batch_only, total = make_metric(), make_evaluator(), make_evaluator()
+    metric(*(x[:3] for x in data))
+    batch_value = metric(*(x[3:] for x in data))
+    batch_only.update(*(x[3:] for x in data))
+    total.update(*data)
+    assert _floats(batch_value) == pytest.approx(batch_only.scalars(), rel=1e-12, abs=1e-15)
+    assert _floats(metric.compute()) == pytest.approx(total.scalars(), rel=1e-12, abs=1e-15)
+
+
+def test_scalars_are_the_number_entries_of_compute():
+    evaluator = ConfidenceEvaluator()
+    evaluator.update(*_batch(2))
+    full, scalars = evaluator.compute(), evaluator.scalars()
+    assert {"auc_avr", "auc_opt", "ratio", "error_rate", "num_images"} <= set(scalars)
+    assert scalars == {k: v for k, v in full.items() if not isinstance(v, list)}
+    regression = RegressionEvaluator()
+    regression.update(*_batch(3)[:2])
+    assert regression.scalars() == regression.compute()
+
+
+def test_package_imports_without_torchmetrics():
+    code = (
+        "import sys\n"
+        "sys.modules['torchmetrics'] = None  # makes 'import torchmetrics' raise ImportError\n"
+        "import focused_loss.metrics\n"
+        "assert 'focused_loss.metrics.tm' not in sys.modules\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
