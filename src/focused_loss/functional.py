@@ -637,13 +637,35 @@ def _closed_form_chunk(spec, pred, target, logits, mask, grad_pred_out, grad_log
     """
     k, a, gamma = spec.closed_form
     diff, weight = _diff_and_weight(pred, target, mask, scratch[0], scratch[1])
-    c = torch.sigmoid(logits, out=scratch[2])
-    need_complement = gamma != 0.0 or grad_logits_out is not None
-    # 1 - c as sigmoid(-l): no cancellation near c = 1
-    complement = torch.neg(logits, out=scratch[3]).sigmoid_() if need_complement else None
-    b = torch.mul(c, -k, out=scratch[4]).add_(a)
-    inv_b = torch.reciprocal(b, out=scratch[5])
-    loss = b.log_()
+    # -log c = max(-l, 0) - log max(c, 1 - c): the log's argument lies in [1/2, 1], so this is
+    # accurate for every finite l, and several times cheaper than logsigmoid on CPU. For the
+    # default gamma = 1 it shares one log with log b, log(b / max(c, 1 - c)).
+    if torch.compiler.is_compiling():
+        # Exp, log and division dominate the compiled loop's time; it takes one of each. With
+        # e = exp(-|l|), (1 + e) c and (1 + e) (1 - c) are 1 and e in the order of l's sign (no
+        # cancellation near c = 1), max(c, 1 - c) = 1 / (1 + e), and D = (1 + e) b > 0.
+        e = torch.exp(-logits.abs())
+        one_plus_e = 1.0 + e
+        positive = logits >= 0
+        scaled_c = torch.where(positive, 1.0, e)
+        big_d = a * one_plus_e - k * scaled_c
+        inv_d = (big_d * one_plus_e).reciprocal()  # 1 / ((1 + e) D)
+        high = big_d * inv_d  # 1 / (1 + e)
+        c = scaled_c * high
+        complement = torch.where(positive, e, 1.0) * high
+        inv_b = one_plus_e * one_plus_e * inv_d
+        loss = torch.log(big_d if gamma == 1.0 else big_d * high)
+    else:
+        c = torch.sigmoid(logits, out=scratch[2])
+        need_complement = gamma != 0.0 or grad_logits_out is not None
+        # 1 - c as sigmoid(-l): no cancellation near c = 1
+        complement = torch.neg(logits, out=scratch[3]).sigmoid_() if need_complement else None
+        b = torch.mul(c, -k, out=scratch[4]).add_(a)
+        inv_b = torch.reciprocal(b, out=scratch[5])
+        if gamma == 1.0:
+            loss = b.div_(torch.maximum(c, complement, out=scratch[7])).log_()
+        else:
+            loss = b.log_()
     if spec.kind == _L2:
         scaled = torch.mul(diff, inv_b, out=scratch[6])  # d / b
         if grad_pred_out is not None:  # d / b^2
@@ -656,10 +678,9 @@ def _closed_form_chunk(spec, pred, target, logits, mask, grad_pred_out, grad_log
         if grad_pred_out is not None:  # sign(d) / b
             torch.mul(diff.sign_(), inv_b, out=grad_pred_out).mul_(weight)
     if gamma != 0.0:
-        # -log c = max(-l, 0) - log max(c, 1 - c): the log's argument lies in [1/2, 1], so this is
-        # accurate for every finite l, and several times cheaper than logsigmoid on CPU.
-        log_max = torch.maximum(c, complement, out=scratch[7]).log_()
-        loss.sub_(log_max, alpha=gamma)
+        if gamma != 1.0:
+            log_max = torch.maximum(c, complement, out=scratch[7]).log_()
+            loss.sub_(log_max, alpha=gamma)
         loss.sub_(torch.clamp(logits, max=0.0, out=scratch[7]), alpha=gamma)
     penalty = spec.logit_penalty
     if penalty != 0.0:

@@ -11,7 +11,7 @@ import torch
 from torch import nn
 from torch._dynamo.testing import CompileCounter
 
-from focused_loss import BetaPrior, FocusedL1, FocusedL2, MaskedL1, MultiScaleLoss
+from focused_loss import BetaPrior, FocusedL1, FocusedL2, MaskedL1, MultiScaleLoss, PowerPrior
 
 
 @pytest.fixture(autouse=True)
@@ -101,3 +101,35 @@ def test_new_shapes_compile_at_most_once_more():
         batch = _batch(0, shape)
         torch.testing.assert_close(compiled(*batch), model(*batch))
     assert counter.frame_count <= 2
+
+
+INDUCTOR_CASES = {
+    "focused_l1": FocusedL1,
+    "focused_l2": FocusedL2,
+    "focused_l1_gamma_2": lambda: FocusedL1(prior=PowerPrior(gamma=2.0)),
+}
+
+
+@pytest.mark.parametrize("case", INDUCTOR_CASES)
+@pytest.mark.parametrize("source", ["logits", "confidence"])
+def test_inductor_equals_eager(case, source):
+    # Inductor runs the compiled-only closed form (one exp, one division); its values and
+    # gradients must match eager's, also for saturated logits, masked elements and NaN targets.
+    loss = INDUCTOR_CASES[case]()
+    gen = torch.Generator().manual_seed(0)
+    shape = (2, 1, 16, 20)
+    pred = torch.randn(shape, generator=gen).requires_grad_(True)
+    raw = (8 * torch.randn(shape, generator=gen)).requires_grad_(True)
+    target = 4 * torch.randn(shape, generator=gen)
+    target.view(-1)[::7] = float("nan")
+    mask = torch.rand(shape, generator=gen) > 0.3
+
+    def run(fn):
+        if source == "logits":
+            value = fn(pred, target, logits=raw, mask=mask)
+        else:
+            value = fn(pred, target, torch.sigmoid(raw), mask=mask)
+        return (value, *torch.autograd.grad(value, [pred, raw]))
+
+    for got, want in zip(run(torch.compile(loss, fullgraph=True)), run(loss), strict=True):
+        torch.testing.assert_close(got, want)
