@@ -80,6 +80,8 @@ def main() -> None:
     focused = FocusedL1(variance=LinearVariance(k=4.0, a=5.0), prior=PowerPrior(gamma=1.0))
     paper = FocusedL1(variance=LinearVariance(k=4.0, a=5.0), prior=PowerPrior(gamma=1.0),
                       logit_penalty=0.0)  # the paper's loss: what the default ridge costs
+    unchecked = FocusedL1(variance=LinearVariance(k=4.0, a=5.0), prior=PowerPrior(gamma=1.0),
+                          validate_args=False)  # what the default value checks cost
     gaussian = nn.GaussianNLLLoss()
 
     cases = {
@@ -90,6 +92,11 @@ def main() -> None:
             lambda: focused(pred, target, logits=logits), [pred, logits]),
         "FocusedL1 (logits, mask), penalty 0": (
             lambda: paper(pred, target, logits=logits, mask=mask), [pred, logits]),
+        # Probabilities are range-checked by default (validate_args), logits need no check.
+        "FocusedL1 (confidence, mask)": (
+            lambda: focused(pred, target, torch.sigmoid(logits), mask=mask), [pred, logits]),
+        "FocusedL1 (confidence, mask), unchecked": (
+            lambda: unchecked(pred, target, torch.sigmoid(logits), mask=mask), [pred, logits]),
         "naive torch ops (logits, mask)": (
             lambda: naive_focused_l1(pred, target, logits, mask), [pred, logits]),
         "nn.GaussianNLLLoss (no mask)": (lambda: gaussian(pred, target, var), [pred, var]),

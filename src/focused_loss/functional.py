@@ -809,25 +809,33 @@ def _validate_values(
 ) -> None:
     """The checks that catch values which would give a wrong number silently: confidence outside
     [0, 1] or NaN, and weights that are NaN, infinite or negative. Logits need none: any value is
-    a confidence, and a NaN shows in the loss. On the CPU they raise with the values found; on
-    other devices they are device-side asserts, so that no check waits for the device."""
+    a confidence, and a NaN shows in the loss. Each tensor costs one ``aminmax`` pass (a NaN
+    makes both extremes NaN, which fails every comparison). On the CPU a failure raises with what
+    was found; on other devices the check is a device-side assert, so nothing waits for it."""
     checks = []
-    if confidence is not None:
-        checks.append((~torch.isnan(confidence).any(), "confidence", "has NaN values",
-                       confidence))
-        checks.append((((confidence >= 0) & (confidence <= 1)).all(), "confidence",
-                       "must lie in [0, 1]", confidence))
-    if mask is not None and mask.is_floating_point():
-        checks.append((~torch.isnan(mask).any(), arg, "has NaN weights", mask))
-        checks.append((~torch.isinf(mask).any(), arg, "has infinite weights", mask))
-        checks.append((((mask >= 0) | torch.isnan(mask)).all(), arg, "has negative weights",
-                       mask))
-    for ok, arg, problem, tensor in checks:
-        message = f"{name}: {arg} of shape {tuple(tensor.shape)} {problem}"
+    if confidence is not None and confidence.numel():
+        low, high = torch.aminmax(confidence)
+        checks.append(((low >= 0) & (high <= 1), "confidence", confidence))
+    if mask is not None and mask.is_floating_point() and mask.numel():
+        low, high = torch.aminmax(mask)
+        checks.append(((low >= 0) & (high < math.inf), arg, mask))
+    for ok, what, tensor in checks:
+        message = f"{name}: {what} of shape {tuple(tensor.shape)}"
         if tensor.device.type != "cpu":
-            torch._assert_async(ok, message)
+            torch._assert_async(ok, f"{message} has values outside the allowed range")
         elif not bool(ok):
-            finite = tensor[torch.isfinite(tensor)]
-            found = (f", found values in [{finite.min().item()}, {finite.max().item()}]"
-                     if finite.numel() and arg == "confidence" else "")
-            raise ValueError(message + found)
+            raise ValueError(message + _value_problem(what, tensor))
+
+
+def _value_problem(what: str, tensor: Tensor) -> str:
+    """Why a tensor failed :func:`_validate_values` (computed only then)."""
+    if what == "confidence":
+        if bool(torch.isnan(tensor).any()):
+            return " has NaN values"
+        return (f" must lie in [0, 1], found values in [{tensor.min().item()}, "
+                f"{tensor.max().item()}]")
+    if bool(torch.isnan(tensor).any()):
+        return " has NaN weights"
+    if bool(torch.isinf(tensor).any()):
+        return " has infinite weights"
+    return " has negative weights"
