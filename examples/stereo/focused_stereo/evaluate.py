@@ -188,12 +188,14 @@ def _region_masks(meta: Mapping, valid: Tensor) -> list[Tensor] | None:
 
 
 def _region_sums(masks: list[Tensor], error: Tensor, confidence: Tensor | None) -> Tensor:
+    """``[pixels, summed error, summed confidence]`` per kind of pixel, on the inputs' device
+    (no synchronisation per image)."""
     sums = []
     for mask in masks:
         weight = mask.double()
-        conf = 0.0 if confidence is None else float((confidence.double() * weight).sum())
-        sums.append([float(weight.sum()), float((error.double() * weight).sum()), conf])
-    return torch.tensor(sums, dtype=torch.float64)
+        conf = weight.new_zeros(()) if confidence is None else (confidence.double() * weight).sum()
+        sums.append(torch.stack([weight.sum(), (error.double() * weight).sum(), conf]))
+    return torch.stack(sums)
 
 
 def _region_metrics(sums: Tensor, has_confidence: bool) -> dict | None:
@@ -313,7 +315,7 @@ def evaluate(
                            target=sample.disparity, valid=sample.valid, rows=panel_rows,
                            title=str(sample.meta.get("name", index)))
                 panels.append(f"panels/{name}")
-        _merge_across_ranks(rows, ctx)
+        _merge_across_ranks(rows, ctx, device)
         metrics = _metrics(rows, dataset_name=dataset_name, resolution=resolution,
                            threshold=threshold, fraction=ensemble_fraction)
         if staging is not None:
@@ -399,7 +401,7 @@ def _update(row: _Row, disparity: Tensor, confidence: Tensor | None, sample_gt: 
     elif confidence is not None:
         row.confidence.update(confidence, error, mask=valid)
     if regions is not None:
-        row.regions += _region_sums(regions, error, confidence)
+        row.regions = row.regions.to(error.device) + _region_sums(regions, error, confidence)
 
 
 def _evaluate_pair(sample: StereoSample, loaded: list[_Model], rows: dict[str, _Row],
@@ -443,7 +445,7 @@ def _panel_name(sample: StereoSample, index: int) -> str:
     return f"{index:04d}_{safe}.png"
 
 
-def _merge_across_ranks(rows: dict[str, _Row], ctx: DistContext) -> None:
+def _merge_across_ranks(rows: dict[str, _Row], ctx: DistContext, device: torch.device) -> None:
     if not ctx.distributed:
         return
     # Disparity rows are small Python lists (one per image): gather them; the confidence
@@ -458,7 +460,8 @@ def _merge_across_ranks(rows: dict[str, _Row], ctx: DistContext) -> None:
             row.disparity.merge(other)
         if row.confidence is not None:
             row.confidence.all_reduce()
-        row.regions = all_reduce_sum(row.regions, ctx)
+        # on the evaluation device: NCCL reduces CUDA tensors only
+        row.regions = all_reduce_sum(row.regions.to(device), ctx)
 
 
 def _metrics(rows: dict[str, _Row], *, dataset_name: str, resolution: tuple[int, int] | None,
