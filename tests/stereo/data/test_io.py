@@ -252,3 +252,29 @@ def test_middlebury_calibration_not_utf8_names_file(tmp_path):
     with pytest.raises(ValueError, match="not UTF-8") as info:
         read_middlebury_calibration(path)
     assert str(path) in str(info.value)
+
+
+def _png_16bit_grey(rows: list[list[int]]) -> bytes:
+    """A 16-bit greyscale PNG written byte by byte from the PNG specification (no image library),
+    as KITTI's devkit writes its disparity maps."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        body = kind + data
+        return struct.pack(">I", len(data)) + body + struct.pack(">I", zlib.crc32(body))
+
+    height, width = len(rows), len(rows[0])
+    header = struct.pack(">IIBBBBB", width, height, 16, 0, 0, 0, 0)  # depth 16, colour type grey
+    scanlines = b"".join(b"\x00" + struct.pack(f">{width}H", *row) for row in rows)  # filter 0
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(scanlines))
+            + chunk(b"IEND", b""))
+
+
+def test_kitti_disparity_known_bytes(tmp_path):
+    # value / 256 is the disparity; 0 marks a pixel without ground truth; big-endian samples
+    path = tmp_path / "000000_10.png"
+    path.write_bytes(_png_16bit_grey([[0, 256, 65535], [1, 12_800, 512]]))
+    disparity, valid = read_kitti_disparity(path)
+    assert disparity.shape == valid.shape == (1, 2, 3)
+    expected = torch.tensor([[[0.0, 1.0, 65535 / 256], [1 / 256, 50.0, 2.0]]])
+    torch.testing.assert_close(disparity, expected)
+    assert valid.tolist() == [[[False, True, True], [True, True, True]]]

@@ -12,6 +12,7 @@ from focused_stereo.config import config_to_dict
 from focused_stereo.flying_shapes import FlyingShapes
 from focused_stereo.io import read_pfm
 from focused_stereo.metrics import DisparityEvaluator
+from focused_stereo.models import Prediction
 from focused_stereo.predict import predict_pair
 from PIL import Image
 
@@ -114,6 +115,26 @@ def test_evaluate_at_another_resolution_scales_disparity_back(runs, tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["resolution"] == [64, 128]
     assert math.isfinite(next(iter(metrics["models"].values()))["epe"])
+
+
+class _ConstantDisparity(torch.nn.Module):
+    """A stand-in network: disparity 4 px and confidence 0.5 at whatever size it is run."""
+
+    def forward(self, left, right):
+        shape = (left.shape[0], 1, *left.shape[-2:])
+        return Prediction(disparity=torch.full(shape, 4.0), confidence=torch.full(shape, 0.5))
+
+
+def test_prediction_at_another_resolution_is_scaled_back_by_the_width_ratio():
+    # Run at half the width: a 4 px disparity there is 8 px at the pair's own width. Height
+    # changes must not scale it.
+    left = right = torch.rand(1, 3, 40, 96)
+    prediction, _ = predict_pair(_ConstantDisparity(), left, right, resolution=(20, 48))
+    assert prediction.disparity.shape == (1, 1, 40, 96)
+    torch.testing.assert_close(prediction.disparity, torch.full((1, 1, 40, 96), 8.0))
+    torch.testing.assert_close(prediction.confidence, torch.full((1, 1, 40, 96), 0.5))
+    taller, _ = predict_pair(_ConstantDisparity(), left, right, resolution=(80, 96))
+    torch.testing.assert_close(taller.disparity, torch.full((1, 1, 40, 96), 4.0))
 
 
 def test_predict_writes_pfm_and_pngs(runs, tmp_path, capsys):
