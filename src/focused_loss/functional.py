@@ -54,7 +54,7 @@ from typing import Literal, NamedTuple, cast
 import torch
 from torch import Tensor
 
-from ._checks import real_parameter
+from ._checks import broadcastable, real_parameter, tensor_values
 from .priors import PowerPrior, Prior, UniformPrior
 from .priors import resolve as resolve_prior
 from .variance import LinearVariance, VarianceMap
@@ -127,7 +127,7 @@ def reduce_loss(
                                                   or weight.is_floating_point()):
             raise TypeError("reduce_loss: weight must be a bool or floating-point tensor")
         # A weight that broadcasts the loss *up* would count each element several times.
-        _check_broadcast("reduce_loss", "weight", weight, loss, target="loss")
+        broadcastable("reduce_loss", "weight", weight, loss.shape, to="loss")
         if not torch.compiler.is_compiling():
             _validate_values("reduce_loss", None, weight, arg="weight")
     if weight is not None and not weighted:
@@ -752,20 +752,6 @@ def _add_(tensor: Tensor, value: Tensor | float) -> None:
         tensor.add_(value)
 
 
-def _check_broadcast(
-    name: str, arg: str, tensor: Tensor, pred: Tensor, *, target: str = "pred"
-) -> None:
-    try:
-        shape = torch.broadcast_shapes(tensor.shape, pred.shape)
-    except RuntimeError:
-        shape = None
-    if shape != pred.shape:
-        raise ValueError(
-            f"{name}: {arg} of shape {tuple(tensor.shape)} is not broadcastable to {target} of "
-            f"shape {tuple(pred.shape)}"
-        )
-
-
 def _check_inputs(
     name: str,
     kind: str,
@@ -794,13 +780,13 @@ def _check_inputs(
         arg, source = ("confidence", confidence) if confidence is not None else ("logits", logits)
         if not isinstance(source, Tensor) or not source.is_floating_point():
             raise ValueError(f"{name}: {arg} must be a floating-point tensor")
-        _check_broadcast(name, arg, source, pred)
+        broadcastable(name, arg, source, pred.shape, to="pred")
     if mask is not None:
         if not isinstance(mask, Tensor):
             raise ValueError(f"{name}: mask must be a bool or floating-point tensor")
         if mask.dtype != torch.bool and not mask.is_floating_point():
             raise ValueError(f"{name}: mask must be bool or floating point, got {mask.dtype}")
-        _check_broadcast(name, "mask", mask, pred)
+        broadcastable(name, "mask", mask, pred.shape, to="pred")
     return source
 
 
@@ -820,11 +806,10 @@ def _validate_values(
         low, high = torch.aminmax(mask)
         checks.append(((low >= 0) & (high < math.inf), arg, mask))
     for ok, what, tensor in checks:
-        message = f"{name}: {what} of shape {tuple(tensor.shape)}"
-        if tensor.device.type != "cpu":
-            torch._assert_async(ok, f"{message} has values outside the allowed range")
-        elif not bool(ok):
-            raise ValueError(message + _value_problem(what, tensor))
+        label = f"{what} of shape {tuple(tensor.shape)}"
+        if tensor.device.type == "cpu" and not bool(ok):  # say what was found
+            raise ValueError(f"{name}: {label}" + _value_problem(what, tensor))
+        tensor_values(name, label, ok, "has values outside the allowed range")
 
 
 def _value_problem(what: str, tensor: Tensor) -> str:
