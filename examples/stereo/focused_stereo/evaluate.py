@@ -395,10 +395,12 @@ def _make_rows(loaded: list[_Model], baseline: _Model | None, *, threshold: floa
 def _update(row: _Row, disparity: Tensor, confidence: Tensor | None, sample_gt: Tensor,
             valid: Tensor, obj_map: Tensor | None, regions: list[Tensor] | None) -> None:
     row.disparity.update(disparity, sample_gt, valid, obj_map)
-    error = _absolute_error(disparity, sample_gt, valid)
     if row.confidence is None:
         confidence = None
-    elif confidence is not None:
+    if confidence is None and regions is None:
+        return
+    error = _absolute_error(disparity, sample_gt, valid)
+    if confidence is not None and row.confidence is not None:
         row.confidence.update(confidence, error, mask=valid)
     if regions is not None:
         row.regions = row.regions.to(error.device) + _region_sums(regions, error, confidence)
