@@ -111,14 +111,12 @@ def _folder(text: str) -> Path:
 
 # -- train -----------------------------------------------------------------------------------
 def _train(args: argparse.Namespace) -> int:
-    import yaml
-
-    from focused_stereo.config import config_to_dict, load_config
+    from focused_stereo.config import config_to_yaml, load_config
     from focused_stereo.train import train
 
     cfg = load_config(args.config, overrides=args.set)
-    if args.print_config:  # the YAML of save_config, which writes run_dir/config.yaml
-        print(yaml.safe_dump(config_to_dict(cfg), sort_keys=False), end="")
+    if args.print_config:  # what train writes to run_dir/config.yaml
+        print(config_to_yaml(cfg), end="")
         return 0
     run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / Path(args.config).stem
     result = train(cfg, run_dir, resume=args.resume, progress=_progress(args))

@@ -41,6 +41,7 @@ __all__ = [
     "available_presets",
     "config_from_dict",
     "config_to_dict",
+    "config_to_yaml",
     "load_config",
     "preset_path",
     "save_config",
@@ -433,9 +434,15 @@ def load_config(name_or_path: str | Path, overrides: Sequence[str] = ()) -> Trai
         raise ConfigError(f"{path}: {error}") from None
 
 
+def config_to_yaml(cfg: TrainConfig) -> str:
+    """The fully resolved configuration as YAML (``load_config`` of a file with it reads it
+    back)."""
+    return yaml.safe_dump(config_to_dict(cfg), sort_keys=False)
+
+
 def save_config(cfg: TrainConfig, path: Path) -> None:
-    """Write the fully resolved configuration as YAML (``load_config(path)`` reads it back)."""
-    path.write_text(yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
+    """Write :func:`config_to_yaml` to ``path``."""
+    path.write_text(config_to_yaml(cfg))
 
 
 def _check_loss_parts(loss: LossConfig) -> None:
