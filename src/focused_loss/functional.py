@@ -31,6 +31,12 @@ Implementation notes, shared by every loss here:
   and under :func:`torch.compile` (which traces it once, as one graph), in one piece. The
   paper's configuration (``LinearVariance`` with ``PowerPrior`` or ``UniformPrior``, from
   logits) has a hand-fused closed form. Under ``torch.no_grad()`` no gradient work is done.
+* Under :func:`torch.compile` the function runs inside selective activation checkpointing
+  (:func:`torch.utils.checkpoint.create_selective_checkpoint_contexts`) with a policy that saves
+  everything: nothing is recomputed, and it stops the partitioner from moving the gradient math
+  into a second, slower loop in the backward. PyTorch logs once per process that a
+  ``context_fn`` was passed to ``torch.utils.checkpoint`` under ``torch.compile``; that is
+  this directive.
 * Double backward (``create_graph=True``, e.g. for a gradient penalty or a meta-learning step)
   works in eager mode: a backward that runs in grad mode recomputes the loss from the saved
   inputs as a plain composition of torch ops, built on the variance map's ``__call__`` and
@@ -48,11 +54,20 @@ Implementation notes, shared by every loss here:
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Literal, NamedTuple, cast
 
 import torch
 from torch import Tensor
+from torch.utils.checkpoint import checkpoint
+
+try:
+    from torch.utils.checkpoint import CheckpointPolicy, create_selective_checkpoint_contexts
+except ImportError:  # torch < 2.4
+    _HAS_SELECTIVE_CHECKPOINT = False
+else:
+    _HAS_SELECTIVE_CHECKPOINT = True
 
 from ._checks import broadcastable, real_parameter, tensor_values
 from .priors import PowerPrior, Prior, UniformPrior
@@ -367,7 +382,28 @@ def _focused(
     )
     # The casts happen inside, so that the inputs saved for double backward are the caller's
     # tensors and not full-size copies.
+    if torch.compiler.is_compiling() and _SAVE_EVERYTHING is not None:
+        # AOTAutograd's partitioner may move the gradient math into the backward graph, e.g.
+        # without a mask it saved the target's validity as bool and the difference, and
+        # recomputed the rest: 2.8 times slower (bool tensors load element by element in
+        # inductor's CPU code). Telling it to save what the forward saves keeps one loop.
+        return checkpoint(
+            _FusedFocusedLoss.apply, pred, target, confidence_input, mask, spec,
+            use_reentrant=False, context_fn=_SAVE_EVERYTHING,
+        )
     return _FusedFocusedLoss.apply(pred, target, confidence_input, mask, spec)
+
+
+def _must_save(ctx: object, op: object, *args: object, **kwargs: object) -> CheckpointPolicy:
+    return CheckpointPolicy.MUST_SAVE
+
+
+# Selective activation checkpointing with a save-everything policy: under torch.compile, a
+# directive to the partitioner (nothing is recomputed). Absent before torch 2.4.
+_SAVE_EVERYTHING = (
+    functools.partial(create_selective_checkpoint_contexts, _must_save)
+    if _HAS_SELECTIVE_CHECKPOINT else None
+)
 
 
 class _LinearPower(NamedTuple):

@@ -133,3 +133,31 @@ def test_inductor_equals_eager(case, source):
 
     for got, want in zip(run(torch.compile(loss, fullgraph=True)), run(loss), strict=True):
         torch.testing.assert_close(got, want)
+
+
+
+@pytest.mark.parametrize("with_mask", [True, False])
+def test_inductor_saves_the_two_gradient_maps(with_mask):
+    # Inductor's partitioner once moved the gradient math into the backward when no mask was
+    # given: it saved the target's validity as bool and the difference, and the backward ran a
+    # second loop with element-by-element bool loads (2.8 times slower). What the compiled
+    # forward saves must be the two gradient maps and scalars, as in eager.
+    gen = torch.Generator().manual_seed(0)
+    shape = (2, 1, 16, 20)
+    pred = torch.randn(shape, generator=gen).requires_grad_(True)
+    logits = torch.randn(shape, generator=gen).requires_grad_(True)
+    target = torch.randn(shape, generator=gen)
+    mask = torch.rand(shape, generator=gen) > 0.3 if with_mask else None
+    saved = []
+
+    def pack(tensor):
+        saved.append((tensor.dtype, tensor.numel()))
+        return tensor
+
+    compiled = torch.compile(FocusedL1(), fullgraph=True)
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda tensor: tensor):
+        loss = compiled(pred, target, logits=logits, mask=mask)
+    loss.backward()
+    full_size = [dtype for dtype, numel in saved if numel == pred.numel()]
+    assert full_size == [torch.float32, torch.float32]
+    assert all(numel in (1, pred.numel()) for _, numel in saved)
