@@ -32,7 +32,7 @@ Implementation notes, shared by every loss here:
   paper's configuration (``LinearVariance`` with ``PowerPrior`` or ``UniformPrior``, from
   logits) has a hand-fused closed form. Under ``torch.no_grad()`` no gradient work is done.
 * Under :func:`torch.compile` the function runs inside selective activation checkpointing
-  (:func:`torch.utils.checkpoint.create_selective_checkpoint_contexts`) with a policy that saves
+  (``torch.utils.checkpoint.create_selective_checkpoint_contexts``) with a policy that saves
   everything: nothing is recomputed, and it stops the partitioner from moving the gradient math
   into a second, slower loop in the backward. PyTorch logs once per process that a
   ``context_fn`` was passed to ``torch.utils.checkpoint`` under ``torch.compile``; that is
