@@ -112,16 +112,20 @@ def main() -> None:
     compile_seconds = None
     if args.compile:
         compile_seconds = 0.0
-        for name, module in [("FocusedL1", focused), ("FocusedL2", focused_l2),
-                             ("FocusedL1 generic", generic)]:
+        for name, module, case_mask in [
+            ("FocusedL1 (logits, mask)", focused, mask),
+            ("FocusedL2 (logits, mask)", focused_l2, mask),
+            ("FocusedL1 generic (logits, mask)", generic, mask),
+            ("FocusedL1 (logits, no mask)", focused, None),
+        ]:
             compiled = torch.compile(module)
-            case = (lambda fn=compiled: fn(pred, target, logits=logits, mask=mask),
+            case = (lambda fn=compiled, m=case_mask: fn(pred, target, logits=logits, mask=m),
                     [pred, logits])
             # The first call traces and compiles; its time less a steady call is the compile
             # time.
             first = time_fwd_bwd(*case)[0]
             compile_seconds += first - min(time_fwd_bwd(*case)[0] for _ in range(3))
-            cases[f"compiled {name} (logits, mask)"] = case
+            cases[f"compiled {name}"] = case
 
     map_bytes = pred.numel() * pred.element_size()
     load_before = os.getloadavg()
