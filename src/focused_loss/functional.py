@@ -60,14 +60,11 @@ from typing import Literal, NamedTuple, cast
 
 import torch
 from torch import Tensor
-from torch.utils.checkpoint import checkpoint
-
-try:
-    from torch.utils.checkpoint import CheckpointPolicy, create_selective_checkpoint_contexts
-except ImportError:  # torch < 2.4
-    _HAS_SELECTIVE_CHECKPOINT = False
-else:
-    _HAS_SELECTIVE_CHECKPOINT = True
+from torch.utils.checkpoint import (
+    CheckpointPolicy,
+    checkpoint,
+    create_selective_checkpoint_contexts,
+)
 
 from ._checks import broadcastable, real_parameter, tensor_values
 from .priors import PowerPrior, Prior, UniformPrior
@@ -382,7 +379,7 @@ def _focused(
     )
     # The casts happen inside, so that the inputs saved for double backward are the caller's
     # tensors and not full-size copies.
-    if torch.compiler.is_compiling() and _SAVE_EVERYTHING is not None:
+    if torch.compiler.is_compiling():
         # AOTAutograd's partitioner may move the gradient math into the backward graph, e.g.
         # without a mask it saved the target's validity as bool and the difference, and
         # recomputed the rest: 2.8 times slower (bool tensors load element by element in
@@ -399,11 +396,8 @@ def _must_save(ctx: object, op: object, *args: object, **kwargs: object) -> Chec
 
 
 # Selective activation checkpointing with a save-everything policy: under torch.compile, a
-# directive to the partitioner (nothing is recomputed). Absent before torch 2.4.
-_SAVE_EVERYTHING = (
-    functools.partial(create_selective_checkpoint_contexts, _must_save)
-    if _HAS_SELECTIVE_CHECKPOINT else None
-)
+# directive to the partitioner (nothing is recomputed).
+_SAVE_EVERYTHING = functools.partial(create_selective_checkpoint_contexts, _must_save)
 
 
 class _LinearPower(NamedTuple):
