@@ -380,10 +380,10 @@ def _focused(
     # The casts happen inside, so that the inputs saved for double backward are the caller's
     # tensors and not full-size copies.
     if torch.compiler.is_compiling():
-        # AOTAutograd's partitioner may move the gradient math into the backward graph, e.g.
-        # without a mask it saved the target's validity as bool and the difference, and
-        # recomputed the rest: 2.8 times slower (bool tensors load element by element in
-        # inductor's CPU code). Telling it to save what the forward saves keeps one loop.
+        # AOTAutograd's partitioner may move the gradient math into the backward graph: without
+        # a mask it saved the target's validity (bool) and the difference and recomputed the
+        # gradients in a second loop, 2.8 times slower. Telling it to save what the forward
+        # saves keeps one loop.
         return checkpoint(
             _FusedFocusedLoss.apply, pred, target, confidence_input, mask, spec,
             use_reentrant=False, context_fn=_SAVE_EVERYTHING,
