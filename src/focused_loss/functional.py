@@ -26,11 +26,13 @@ Implementation notes, shared by every loss here:
   (before any dtype cast), for double backward: references, not copies, but they stay alive until
   backward, an in-place change to one before backward makes backward raise (as with most torch
   ops), and saved-tensor hooks such as :class:`torch.autograd.graph.save_on_cpu` pack them too.
-  Its backward is a single multiplication. In eager CPU execution the chain runs over chunks of
-  :math:`2^{17}` elements in a few reused scratch buffers that stay in cache; on other devices,
-  and under :func:`torch.compile` (which traces it once, as one graph), in one piece. The
-  paper's configuration (``LinearVariance`` with ``PowerPrior`` or ``UniformPrior``, from
-  logits) has a hand-fused closed form. Under ``torch.no_grad()`` no gradient work is done.
+  Its backward is a single multiplication, done in place on the saved maps (which then become
+  the gradients) unless the graph is kept for another backward (``retain_graph=True``). In eager
+  CPU execution the chain runs over chunks of :math:`2^{17}` elements in a few reused scratch
+  buffers that stay in cache; on other devices, and under :func:`torch.compile` (which traces it
+  once, as one graph), in one piece. The paper's configuration (``LinearVariance`` with
+  ``PowerPrior`` or ``UniformPrior``, from logits) has a hand-fused closed form. Under
+  ``torch.no_grad()`` no gradient work is done.
 * Under :func:`torch.compile` the function runs inside selective activation checkpointing
   (``torch.utils.checkpoint.create_selective_checkpoint_contexts``) with a policy that saves
   everything: nothing is recomputed, and it stops the partitioner from moving the gradient math
@@ -545,14 +547,36 @@ class _FusedFocusedLoss(torch.autograd.Function):
             grad_out = grad_out * inv_count
         if grad_out.dim() > 0:
             grad_out = grad_out.reshape(-1)
+        # Unless this backward keeps the graph for another one, nothing reads the saved maps
+        # again: scaling them in place spares two full-size allocations and their first writes.
+        scale = torch.mul if _graph_is_kept() else torch.Tensor.mul_
         g_pred = g_target = g_confidence = None
         if grad_pred is not None:
-            g = (grad_pred * grad_out).view(shape)
+            g = scale(grad_pred, grad_out).view(shape)
             g_pred = g if ctx.needs_input_grad[0] else None
             g_target = g.neg() if ctx.needs_input_grad[1] else None
         if grad_confidence is not None:
-            g_confidence = (grad_confidence * grad_out).view(shape).sum_to_size(confidence_shape)
+            g_confidence = scale(grad_confidence, grad_out).view(shape).sum_to_size(
+                confidence_shape)
         return g_pred, g_target, g_confidence, None, None
+
+
+# Whether the running backward keeps the graph (``retain_graph=True``). A private function, but it
+# is the one AOTAutograd asks before a compiled backward may overwrite saved tensors; where a
+# torch lacks it, the backward never overwrites them.
+_current_backward_keeps_graph = getattr(
+    torch._C._autograd, "_get_current_graph_task_keep_graph", None)
+
+
+def _graph_is_kept() -> bool:
+    """True if the saved tensors may be read by another backward, or if that cannot be known.
+
+    While compiling, the backward is traced rather than run (AOTAutograd decides on its own
+    buffers), so this answers True there.
+    """
+    if _current_backward_keeps_graph is None or torch.compiler.is_compiling():
+        return True
+    return bool(_current_backward_keeps_graph())
 
 
 def _grad_with_graph(

@@ -1,5 +1,6 @@
 """The speed paths of the fused losses agree with the eager kernel: the compiled loss with each
-kind of mask (a bool mask reaches inductor as a uint8 copy), and the op that makes that copy."""
+kind of mask (a bool mask reaches inductor as a uint8 copy), the op that makes that copy, and the
+backward that scales the saved gradient maps in place unless the graph is kept."""
 
 from __future__ import annotations
 
@@ -39,3 +40,46 @@ def test_inductor_equals_eager_for_every_mask_kind(loss, mask_kind):
 
     for got, want in zip(run(torch.compile(fn, fullgraph=True)), run(fn), strict=True):
         torch.testing.assert_close(got, want)
+
+
+def _leaves(shape=(2, 1, 9, 11), seed=3):
+    gen = torch.Generator().manual_seed(seed)
+    pred = torch.randn(shape, generator=gen).requires_grad_(True)
+    logits = (3 * torch.randn(shape, generator=gen)).requires_grad_(True)
+    target = 4 * torch.randn(shape, generator=gen)
+    mask = torch.rand(shape, generator=gen) > 0.3
+    return pred, target, logits, mask
+
+
+@pytest.mark.parametrize("loss", [FocusedL1, FocusedL2])
+@pytest.mark.parametrize("reduction", ["mean", "sum", "none"])
+def test_backward_hands_over_the_saved_maps_when_the_graph_is_freed(loss, reduction):
+    pred, target, logits, mask = _leaves()
+    saved = []
+
+    def pack(tensor):
+        saved.append(tensor.untyped_storage().data_ptr())
+        return tensor
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda tensor: tensor):
+        value = loss(reduction=reduction)(pred, target, logits=logits, mask=mask)
+    want = torch.autograd.grad(value.sum(), (pred, logits), retain_graph=True)
+    value.sum().backward()
+    # No new full-size tensors: the gradients are the saved maps, scaled in place.
+    assert pred.grad.untyped_storage().data_ptr() in saved
+    assert logits.grad.untyped_storage().data_ptr() in saved
+    torch.testing.assert_close(pred.grad, want[0], rtol=0, atol=0)
+    torch.testing.assert_close(logits.grad, want[1], rtol=0, atol=0)
+
+
+def test_a_kept_graph_keeps_its_saved_maps():
+    pred, target, logits, mask = _leaves()
+    value = FocusedL1()(pred, target, logits=logits, mask=mask)
+    first = torch.autograd.grad(value, (pred, logits), retain_graph=True)
+    for grad in first:  # what a caller may do with a gradient it was handed
+        grad.mul_(-7.0)
+    second = torch.autograd.grad(value * 3.0, (pred, logits), retain_graph=True)
+    third = torch.autograd.grad(value, (pred, logits))
+    for a, b, c in zip(first, second, third, strict=True):
+        torch.testing.assert_close(a, -7.0 * c)
+        torch.testing.assert_close(b, 3.0 * c)
