@@ -725,11 +725,34 @@ def _linear_power_chunk(spec, pred, target, logits, mask, grad_pred_out, grad_lo
     :math:`\partial \ell_i / \partial \ell = (1 - c)\,\big(k c (H - 1) / b - \gamma\big)`.
     """
     k, a, gamma = spec.linear_power
-    diff, weight = _diff_and_weight(pred, target, mask, scratch[0], scratch[1])
+    penalty = spec.logit_penalty
+    compiling = torch.compiler.is_compiling()
     # -log c = max(-l, 0) - log max(c, 1 - c): the log's argument lies in [1/2, 1], so this is
     # accurate for every finite l, and several times cheaper than logsigmoid on CPU. For the
     # default gamma = 1 it shares one log with log b, log(b / max(c, 1 - c)).
-    if torch.compiler.is_compiling():
+    if not compiling:
+        # c and 1 - c from one exp, neither by cancellation: with e = exp(l), 1 - c = 1 / (1 + e)
+        # and c = e (1 - c). Capping l one below log(dtype max) keeps e finite; past the cap
+        # 1 - c is below the dtype's smallest normal number either way. Cheaper than two
+        # sigmoids.
+        cap = math.log(torch.finfo(logits.dtype).max) - 1.0
+        e = torch.clamp(logits, max=cap, out=scratch[2]).exp_()
+    # On the CPU the logits were just read for the first time. What comes straight from them
+    # follows while they are in cache: gamma min(l, 0) less the ridge lambda / 2 l^2 (subtracted
+    # from the loss below) and the ridge's gradient lambda l. The target and the prediction are
+    # read last, just before the terms that use them.
+    logit_terms = None
+    if gamma != 0.0:
+        logit_terms = torch.clamp(logits, max=0.0, out=scratch[7])
+        if gamma != 1.0:
+            logit_terms.mul_(gamma)
+        if penalty != 0.0:
+            logit_terms.addcmul_(logits, logits, value=-0.5 * penalty)
+    elif penalty != 0.0:
+        logit_terms = torch.mul(logits, logits, out=scratch[7]).mul_(-0.5 * penalty)
+    if penalty != 0.0 and grad_logits_out is not None:
+        torch.mul(logits, penalty, out=grad_logits_out)  # the rest is added to it below
+    if compiling:
         # Exp, log and division dominate the compiled loop's time; it takes one of each. With
         # e = exp(-|l|), (1 + e) c and (1 + e) (1 - c) are 1 and e in the order of l's sign (no
         # cancellation near c = 1), max(c, 1 - c) = 1 / (1 + e), and D = (1 + e) b > 0.
@@ -745,16 +768,19 @@ def _linear_power_chunk(spec, pred, target, logits, mask, grad_pred_out, grad_lo
         inv_b = one_plus_e * one_plus_e * inv_d
         loss = torch.log(scaled_b if gamma == 1.0 else scaled_b * high)
     else:
-        c = torch.sigmoid(logits, out=scratch[2])
-        need_complement = gamma != 0.0 or grad_logits_out is not None
-        # 1 - c as sigmoid(-l): no cancellation near c = 1
-        complement = torch.neg(logits, out=scratch[3]).sigmoid_() if need_complement else None
-        b = torch.mul(c, -k, out=scratch[4]).add_(a)
+        complement = torch.add(e, 1.0, out=scratch[3]).reciprocal_()
+        c = e.mul_(complement)
+        b = torch.sub(c.new_full((), a), c, alpha=k, out=scratch[4])
         inv_b = torch.reciprocal(b, out=scratch[5])
         if gamma == 1.0:
-            loss = b.div_(torch.maximum(c, complement, out=scratch[7])).log_()
+            loss = b.div_(torch.maximum(c, complement, out=scratch[6])).log_()
         else:
             loss = b.log_()
+    if gamma != 0.0 and gamma != 1.0:
+        loss.sub_(torch.maximum(c, complement, out=scratch[6]).log_(), alpha=gamma)
+    if logit_terms is not None:
+        loss.sub_(logit_terms)
+    diff, weight = _diff_and_weight(pred, target, mask, scratch[0], scratch[1])
     if spec.kind == _L2:
         scaled = torch.mul(diff, inv_b, out=scratch[6])  # d / b
         if grad_pred_out is not None:  # d / b^2
@@ -764,23 +790,16 @@ def _linear_power_chunk(spec, pred, target, logits, mask, grad_pred_out, grad_lo
     else:
         scaled_error = torch.abs(diff, out=scratch[6]).mul_(inv_b)
         loss.add_(scaled_error)
-        if grad_pred_out is not None:  # sign(d) / b
-            torch.mul(diff.sign_(), inv_b, out=grad_pred_out).mul_(weight)
-    if gamma != 0.0:
-        if gamma != 1.0:
-            log_max = torch.maximum(c, complement, out=scratch[7]).log_()
-            loss.sub_(log_max, alpha=gamma)
-        loss.sub_(torch.clamp(logits, max=0.0, out=scratch[7]), alpha=gamma)
-    penalty = spec.logit_penalty
-    if penalty != 0.0:
-        loss.addcmul_(logits, logits, value=0.5 * penalty)
     if grad_logits_out is not None:
         grad = scaled_error.sub_(1.0).mul_(c)
         grad = torch.addcmul(grad.new_full((), -gamma), grad, inv_b, value=k, out=grad)
-        grad = torch.mul(grad, complement, out=grad_logits_out)
         if penalty != 0.0:
-            grad.add_(logits, alpha=penalty)
-        grad.mul_(weight)
+            grad_logits_out.addcmul_(grad, complement)
+        else:
+            torch.mul(grad, complement, out=grad_logits_out)
+        grad_logits_out.mul_(weight)
+    if spec.kind != _L2 and grad_pred_out is not None:  # sign(d) / b
+        torch.mul(diff.sign_(), inv_b, out=grad_pred_out).mul_(weight)
     return loss, weight
 
 

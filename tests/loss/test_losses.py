@@ -104,11 +104,13 @@ class _SubclassedPowerPrior(PowerPrior):
 @pytest.mark.parametrize("gamma", [0.0, 2.5])
 @pytest.mark.parametrize("reduction", ["mean", "none"])
 def test_closed_form_kernel_matches_generic_kernel(name, gamma, reduction):
-    # float32 over more than one CPU chunk (2^17 elements), with extreme logits and float weights.
+    # float32 over more than one CPU chunk (2^17 elements), with extreme logits (around the
+    # closed form's cap of exp's argument, 87.7, too) and float weights.
     fn = LOSSES[name][0]
     pred, target, logits, _ = _inputs(shape=(1, 1, 363, 370), dtype=torch.float32, seed=11)
     with torch.no_grad():
-        logits.view(-1)[:6] = torch.tensor([-100.0, -40.0, -20.0, 20.0, 40.0, 100.0])
+        logits.view(-1)[:10] = torch.tensor(
+            [-100.0, -89.0, -87.5, -40.0, -20.0, 20.0, 40.0, 87.5, 89.0, 100.0])
     target.view(-1)[::101] = float("nan")
     weight = torch.rand(pred.shape, generator=torch.Generator().manual_seed(4))
     closed = UniformPrior() if gamma == 0.0 else PowerPrior(gamma)
