@@ -549,7 +549,7 @@ class _FusedFocusedLoss(torch.autograd.Function):
             grad_out = grad_out.reshape(-1)
         # Unless this backward keeps the graph for another one, nothing reads the saved maps
         # again: scaling them in place spares two full-size allocations and their first writes.
-        scale = torch.mul if _graph_is_kept() else torch.Tensor.mul_
+        scale = torch.Tensor.mul_ if _may_overwrite_saved_maps(grad_out) else torch.mul
         g_pred = g_target = g_confidence = None
         if grad_pred is not None:
             g = scale(grad_pred, grad_out).view(shape)
@@ -562,21 +562,26 @@ class _FusedFocusedLoss(torch.autograd.Function):
 
 
 # Whether the running backward keeps the graph (``retain_graph=True``). A private function, but it
-# is the one AOTAutograd asks before a compiled backward may overwrite saved tensors; where a
-# torch lacks it, the backward never overwrites them.
+# is the one AOTAutograd asks before a compiled backward may overwrite saved tensors.
 _current_backward_keeps_graph = getattr(
     torch._C._autograd, "_get_current_graph_task_keep_graph", None)
 
 
-def _graph_is_kept() -> bool:
-    """True if the saved tensors may be read by another backward, or if that cannot be known.
+def _may_overwrite_saved_maps(grad_out: Tensor) -> bool:
+    """True if no later backward reads the saved gradient maps, so that this one may scale them
+    in place: the graph is freed and ``grad_out`` is a plain tensor (a batched one, as with
+    ``is_grads_batched=True``, carries a batch dimension that the maps lack).
 
-    While compiling, the backward is traced rather than run (AOTAutograd decides on its own
-    buffers), so this answers True there.
+    False wherever that cannot be known, and while compiling, where the backward is traced and
+    AOTAutograd decides about its own buffers.
     """
-    if _current_backward_keeps_graph is None or torch.compiler.is_compiling():
-        return True
-    return bool(_current_backward_keeps_graph())
+    functorch = torch._C._functorch
+    if (_current_backward_keeps_graph is None or torch.compiler.is_compiling()
+            or type(grad_out) is not Tensor
+            or functorch.is_functorch_wrapped_tensor(grad_out)  # vmap, grad, jvp
+            or functorch.is_legacy_batchedtensor(grad_out)):  # is_grads_batched=True
+        return False
+    return not _current_backward_keeps_graph()
 
 
 def _grad_with_graph(

@@ -83,3 +83,17 @@ def test_a_kept_graph_keeps_its_saved_maps():
     for a, b, c in zip(first, second, third, strict=True):
         torch.testing.assert_close(a, -7.0 * c)
         torch.testing.assert_close(b, 3.0 * c)
+
+
+@pytest.mark.parametrize("reduction", ["mean", "none"])
+def test_batched_backward_leaves_the_saved_maps_alone(reduction):
+    # is_grads_batched runs the backward under vmap: grad_out has a batch the maps lack.
+    pred, target, logits, mask = _leaves()
+    value = FocusedL1(reduction=reduction)(pred, target, logits=logits, mask=mask)
+    grad_outs = torch.stack([torch.ones_like(value), 2.5 * torch.ones_like(value)])
+    singles = [torch.autograd.grad(value, (pred, logits), grad_out, retain_graph=True)
+               for grad_out in grad_outs]
+    batched = torch.autograd.grad(value, (pred, logits), grad_outs, is_grads_batched=True)
+    for i, single in enumerate(singles):
+        for got, want in zip(batched, single, strict=True):
+            torch.testing.assert_close(got[i], want)
