@@ -2,7 +2,8 @@
 
 Run: ``python benchmarks/bench_loss.py [--repeats N] [--shape B C H W] [--threads T] [--compile]``.
 All losses run side by side in one process on the same inputs; ratios are relative to
-``F.l1_loss`` (no mask). ``--compile`` adds ``torch.compile`` (inductor) of FocusedL1, FocusedL2
+``F.l1_loss`` (no mask). "paired" is the median over rounds of the ratio within a round, with its
+quartiles. ``--compile`` adds ``torch.compile`` (inductor) of FocusedL1, FocusedL2
 and the generic-kernel FocusedL1, and reports their compile time separately.
 """
 
@@ -132,9 +133,12 @@ def main() -> None:
     # Interleave the cases round by round so that load from other processes hits all alike.
     # Other processes only ever add time, so the minimum over rounds is the least disturbed
     # measurement; process CPU time is less sensitive to preemption than wall time.
+    # Every other round runs the cases in reverse order, so that no case always follows the same
+    # one (a case measured right after a large one pays for the cache it left behind).
     times: dict[str, list[tuple[float, float, float]]] = {name: [] for name in cases}
     for round_ in range(args.repeats + 1):
-        for name, (fn, leaves) in cases.items():
+        order = list(cases.items())
+        for name, (fn, leaves) in order if round_ % 2 == 0 else reversed(order):
             measured = time_fwd_bwd(fn, leaves)
             if round_ > 0:  # round 0 warms up
                 times[name].append(measured)
@@ -145,6 +149,11 @@ def main() -> None:
     # Forward and backward of the same (fastest) round, so that the two add up to "wall".
     forward = {name: min(ts)[2] for name, ts in times.items()}
     base = next(iter(cases))
+    # The ratio within each round, where both ran under the same load: its median and quartiles.
+    paired = {name: sorted(w / b for (w, _, _), (b, _, _) in zip(ts, times[base], strict=True))
+              for name, ts in times.items()}
+    quartiles = {name: (r[len(r) // 4], r[len(r) // 2], r[(3 * len(r)) // 4])
+                 for name, r in paired.items()}
 
     print(f"machine: {cpu_model()}, {os.cpu_count()} logical CPUs, torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads, shape {shape} float32, best of {args.repeats}")
@@ -153,13 +162,14 @@ def main() -> None:
         print(f"torch.compile (inductor), first calls minus steady calls, all compiled cases: "
               f"{compile_seconds:.1f} s")
     print(f"{'loss':40s} {'wall ms':>8s} {'x l1':>6s} {'cpu ms':>8s} {'x l1':>6s} "
-          f"{'median ms':>10s} {'x l1':>6s} {'fwd ms':>7s} {'bwd ms':>7s} "
-          f"{'saved MB':>9s} {'maps':>5s}")
+          f"{'median ms':>10s} {'x l1':>6s} {'paired x l1 (IQR)':>18s} {'fwd ms':>7s} "
+          f"{'bwd ms':>7s} {'saved MB':>9s} {'maps':>5s}")
     for name, (fn, _) in cases.items():
         saved = saved_bytes(fn, (pred, target, logits, var, mask))
         print(f"{name:40s} {wall[name] * 1e3:8.2f} {wall[name] / wall[base]:6.2f} "
               f"{cpu[name] * 1e3:8.2f} {cpu[name] / cpu[base]:6.2f} "
               f"{median[name] * 1e3:10.2f} {median[name] / median[base]:6.2f} "
+              f"{quartiles[name][1]:6.2f} ({quartiles[name][0]:.2f}-{quartiles[name][2]:.2f}) "
               f"{forward[name] * 1e3:7.2f} {(wall[name] - forward[name]) * 1e3:7.2f} "
               f"{saved / 2**20:9.1f} {saved / map_bytes:5.2f}")
 
