@@ -27,6 +27,7 @@ from collections import defaultdict
 import torch
 import torch.nn.functional as F
 from _machine import cpu_model
+from bench_loss import time_fwd_bwd
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from focused_loss import FocusedL1, functional
@@ -186,22 +187,16 @@ def main() -> None:
     arithmetic = (per_call[resident] - per_call[small]) / (resident - small)
     dispatch = per_call[small]
 
-    def forward_backward(fn) -> tuple[float, float]:
-        """Forward + backward and backward seconds of the fastest of ``repeats`` rounds."""
-        rounds = []
-        for _ in range(args.repeats + 1):
-            pred.grad = logits.grad = None
-            start = time.perf_counter()
-            loss = fn()
-            middle = time.perf_counter()
-            loss.backward()
-            end = time.perf_counter()
-            rounds.append((end - start, end - middle))
-        return min(rounds[1:])
+    def forward_backward(fn, leaves) -> tuple[float, float]:
+        """Forward + backward and backward seconds of the fastest of ``repeats`` rounds, after
+        one warm-up round."""
+        time_fwd_bwd(fn, leaves)
+        wall, _, forward = min(time_fwd_bwd(fn, leaves) for _ in range(args.repeats))
+        return wall, wall - forward
 
     focused_step, backward = forward_backward(
-        lambda: loss_fn(pred, target, logits=logits, mask=mask))
-    l1_step, _ = forward_backward(lambda: F.l1_loss(pred, target))
+        lambda: loss_fn(pred, target, logits=logits, mask=mask), [pred, logits])
+    l1_step, _ = forward_backward(lambda: F.l1_loss(pred, target), [pred])
     print()
     print(f"chunk kernel on cached inputs ({counter.calls} ATen calls per chunk):")
     for size, seconds in per_call.items():

@@ -742,7 +742,7 @@ def _linear_power_chunk(spec, pred, target, logits, mask, grad_pred_out, grad_lo
         # sigmoids.
         cap = math.log(torch.finfo(logits.dtype).max) - 1.0
         e = torch.clamp(logits, max=cap, out=scratch[2]).exp_()
-    # On the CPU the logits were just read for the first time. What comes straight from them
+    # In eager code the clamp above was the logits' first read. What comes straight from them
     # follows while they are in cache: gamma min(l, 0) less the ridge lambda / 2 l^2 (subtracted
     # from the loss below) and the ridge's gradient lambda l. The target and the prediction are
     # read last, just before the terms that use them.
