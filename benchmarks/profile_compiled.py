@@ -84,8 +84,8 @@ def reference_loops(pred, target, logits, mask) -> dict[str, Callable[[], object
     inputs = (pred.detach(), target, logits.detach(), mask_bytes)
     first, second = torch.compile(loads_and_stores), torch.compile(with_transcendentals)
     return {
-        "loop: loads and stores only (forward)": lambda: first(*inputs),
-        "loop: + one exp, log, division (forward)": lambda: second(*inputs),
+        "loop alone: loads and stores only (forward)": lambda: first(*inputs),
+        "loop alone: + one exp, log and division (forward)": lambda: second(*inputs),
     }
 
 
