@@ -60,6 +60,34 @@ def time_fwd_bwd(fn, leaves) -> tuple[float, float, float]:
     return time.perf_counter() - wall, time.process_time() - cpu, forward
 
 
+def loss_inputs(shape: tuple[int, ...]) -> tuple[torch.Tensor, ...]:
+    """The benchmarks' inputs, seeded: prediction and logits (leaves), target, and a bool mask
+    that keeps about 80 % of the pixels."""
+    gen = torch.Generator().manual_seed(0)
+    pred = torch.randn(shape, generator=gen).mul_(10).requires_grad_(True)
+    logits = torch.randn(shape, generator=gen).requires_grad_(True)
+    target = torch.randn(shape, generator=gen).mul_(10)
+    mask = torch.rand(shape, generator=gen) > 0.2
+    return pred, logits, target, mask
+
+
+def interleaved_rounds(cases: dict, repeats: int, measure) -> dict[str, list]:
+    """``measure(*case)`` for every case, round by round, after one warm-up round.
+
+    Load from other processes then hits all cases alike. Every other round runs the cases in
+    reverse order, so that no case always follows the same one (a case measured right after a
+    large one pays for the cache it left behind).
+    """
+    times: dict[str, list] = {name: [] for name in cases}
+    for round_ in range(repeats + 1):
+        order = list(cases.items())
+        for name, case in order if round_ % 2 == 0 else reversed(order):
+            measured = measure(*case)
+            if round_ > 0:
+                times[name].append(measured)
+    return times
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--repeats", type=int, default=15)
@@ -71,13 +99,11 @@ def main() -> None:
     if args.threads is not None:
         torch.set_num_threads(args.threads)
 
-    gen = torch.Generator().manual_seed(0)
     shape = tuple(args.shape)
-    pred = torch.randn(shape, generator=gen).mul_(10).requires_grad_(True)
-    logits = torch.randn(shape, generator=gen).requires_grad_(True)
-    var = torch.rand(shape, generator=gen).add_(0.5).requires_grad_(True)
-    target = torch.randn(shape, generator=gen).mul_(10)
-    mask = torch.rand(shape, generator=gen) > 0.2
+    pred, logits, target, mask = loss_inputs(shape)
+    # GaussianNLLLoss's variance, in the range a focused loss's b(c) covers.
+    var = torch.rand(shape, generator=torch.Generator().manual_seed(1)).add_(0.5)
+    var.requires_grad_(True)
     focused = FocusedL1(variance=LinearVariance(k=4.0, a=5.0), prior=PowerPrior(gamma=1.0))
     paper = FocusedL1(variance=LinearVariance(k=4.0, a=5.0), prior=PowerPrior(gamma=1.0),
                       logit_penalty=0.0)  # the paper's loss: what the default ridge costs
@@ -130,18 +156,9 @@ def main() -> None:
 
     map_bytes = pred.numel() * pred.element_size()
     load_before = os.getloadavg()
-    # Interleave the cases round by round so that load from other processes hits all alike.
     # Other processes only ever add time, so the minimum over rounds is the least disturbed
     # measurement; process CPU time is less sensitive to preemption than wall time.
-    # Every other round runs the cases in reverse order, so that no case always follows the same
-    # one (a case measured right after a large one pays for the cache it left behind).
-    times: dict[str, list[tuple[float, float, float]]] = {name: [] for name in cases}
-    for round_ in range(args.repeats + 1):
-        order = list(cases.items())
-        for name, (fn, leaves) in order if round_ % 2 == 0 else reversed(order):
-            measured = time_fwd_bwd(fn, leaves)
-            if round_ > 0:  # round 0 warms up
-                times[name].append(measured)
+    times = interleaved_rounds(cases, args.repeats, time_fwd_bwd)
     load_after = os.getloadavg()
     wall = {name: min(w for w, _, _ in ts) for name, ts in times.items()}
     cpu = {name: min(c for _, c, _ in ts) for name, ts in times.items()}

@@ -31,7 +31,7 @@ from collections.abc import Callable
 import torch
 import torch.nn.functional as F
 from _machine import cpu_model
-from bench_loss import time_fwd_bwd
+from bench_loss import interleaved_rounds, loss_inputs, time_fwd_bwd
 from torch._inductor.async_compile import AsyncCompile
 from torch._inductor.codecache import PyCodeCache
 
@@ -99,12 +99,8 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
 
-    gen = torch.Generator().manual_seed(0)
     shape = tuple(args.shape)
-    pred = torch.randn(shape, generator=gen).mul_(10).requires_grad_(True)
-    logits = torch.randn(shape, generator=gen).requires_grad_(True)
-    target = torch.randn(shape, generator=gen).mul_(10)
-    mask = torch.rand(shape, generator=gen) > 0.2
+    pred, logits, target, mask = loss_inputs(shape)
     compiled = torch.compile(FocusedL1())
     leaves = [pred, logits]
 
@@ -146,13 +142,7 @@ def main() -> None:
         return wall, wall, wall
 
     load_before = os.getloadavg()
-    times: dict[str, list[tuple[float, float, float]]] = {label: [] for label in cases}
-    for round_ in range(args.repeats + 1):
-        order = list(cases.items())
-        for label, (fn, case_leaves) in order if round_ % 2 == 0 else reversed(order):
-            measured = measure(fn, case_leaves)
-            if round_ > 0:  # round 0 warms up (and compiles the reference loops)
-                times[label].append(measured)
+    times = interleaved_rounds(cases, args.repeats, measure)
     setattr(module, name, generated)
     load_after = os.getloadavg()
 

@@ -27,7 +27,7 @@ from collections import defaultdict
 import torch
 import torch.nn.functional as F
 from _machine import cpu_model
-from bench_loss import time_fwd_bwd
+from bench_loss import loss_inputs, time_fwd_bwd
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from focused_loss import FocusedL1, functional
@@ -131,12 +131,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
-    gen = torch.Generator().manual_seed(0)
     shape = tuple(args.shape)
-    pred = torch.randn(shape, generator=gen).mul_(10).requires_grad_(True)
-    logits = torch.randn(shape, generator=gen).requires_grad_(True)
-    target = torch.randn(shape, generator=gen).mul_(10)
-    mask = torch.rand(shape, generator=gen) > 0.2
+    pred, logits, target, mask = loss_inputs(shape)
     loss_fn = FocusedL1()
 
     def forward() -> float:
