@@ -215,7 +215,7 @@ def focused_l1_loss(
         full: add :math:`\log 2` and the prior's :math:`\log Z`, making the value an exact
             negative log-likelihood (plus the logit penalty, when it is not 0).
         logit_penalty: weight :math:`\lambda \ge 0` of the ridge on the logit; default
-            ``0.01``. ``0`` gives the paper's loss. With ``confidence`` instead of ``logits`` the
+            ``0.003``. ``0`` gives the paper's loss. With ``confidence`` instead of ``logits`` the
             logit is computed from the clamped confidence.
         validate_args: check the values that would otherwise give a wrong number silently
             (confidence in :math:`[0, 1]`, no negative or NaN weights); default ``True``, as in
