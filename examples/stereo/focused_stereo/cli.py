@@ -409,22 +409,22 @@ def build_parser() -> argparse.ArgumentParser:
                         "Metrics are computed at the ground truth's resolution.")
     p.add_argument("--roc-threshold", type=_positive_float, default=1.0, metavar="PX",
                    help="theta of the confidence ROC: a pixel is wrong if its error exceeds it "
-                        "(default 1, the paper's; 3 is common on KITTI)")
+                        "(default %(default)s, the paper's; 3 is common on KITTI)")
     p.add_argument("--ensemble-with", metavar="BASELINE_CKPT",
                    help="add the confidence-guided ensemble of each confidence model with this "
                         "baseline")
     p.add_argument("--ensemble-fraction", type=_fraction, default=0.15, metavar="F",
                    help="share of least-confident pixels per image the baseline replaces "
-                        "(default 0.15, the paper's)")
+                        "(default %(default)s, the paper's)")
     p.add_argument("--lrc", action="store_true",
                    help="add each model with left-right-consistency confidence (classical "
                         "comparison; two extra passes per image)")
     p.add_argument("--limit", type=_positive_int, metavar="N",
                    help="evaluate only the first N pairs")
     p.add_argument("--panels", type=_non_negative_int, default=4, metavar="N",
-                   help="visual panels of the first N pairs (default 4)")
+                   help="visual panels of the first N pairs (default %(default)s)")
     p.add_argument("--out", type=_folder, default="runs/eval", metavar="DIR",
-                   help="output folder (default runs/eval)")
+                   help="output folder (default %(default)s)")
     _common(p)
     p.set_defaults(func=_evaluate)
 
@@ -465,7 +465,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "held-out scenes and write report.md (table, ROC plot, panels) and "
                     "metrics.json. About 12-16 minutes on 2 cores; --quick under 2.")
     p.add_argument("--out", type=_folder, default="runs/demo", metavar="DIR",
-                   help="output folder (default runs/demo)")
+                   help="output folder (default %(default)s)")
     p.add_argument("--quick", action="store_true",
                    help="a smaller budget (under 2 minutes; shows the pipeline, the models "
                         "stay far from converged)")
@@ -508,13 +508,13 @@ def build_parser() -> argparse.ArgumentParser:
                     "baseline). An interrupted study continues where it stopped.")
     p.add_argument("--budget", default="default", help="CPU budget: default or quick")
     p.add_argument("--seeds", type=_positive_int, default=3, metavar="N",
-                   help="seeds 0..N-1 (default 3)")
+                   help="seeds 0..N-1 (default %(default)s)")
     p.add_argument("--jobs", type=_positive_int, default=2, metavar="N",
-                   help="runs side by side, one thread each (default 2)")
+                   help="runs side by side, one thread each (default %(default)s)")
     p.add_argument("--gamma", type=_non_negative_float, action="append", metavar="G",
                    help="gamma of the focused models (repeatable; default 0 0.5 1 2)")
     p.add_argument("--out", type=_folder, default="runs/study", metavar="DIR",
-                   help="run folders (default runs/study)")
+                   help="run folders (default %(default)s)")
     p.add_argument("--json", metavar="FILE", help="the study's JSON (default OUT/study.json)")
     p.add_argument("--iterations", type=_positive_int, metavar="N",
                    help="fine-tuning steps instead of the budget's (smoke tests)")
