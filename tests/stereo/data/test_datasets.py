@@ -14,6 +14,7 @@ from focused_stereo.data.datasets import (
     StereoDataset,
     StereoSample,
 )
+from focused_stereo.data.flying_shapes import FlyingShapes
 from focused_stereo.data.io import write_pfm
 from PIL import Image
 from torch.utils.data import DataLoader, default_collate
@@ -122,6 +123,9 @@ def test_middlebury_scene_filter_and_errors(trees, tmp_path):
         Middlebury2014(root, resolution="H")
     with pytest.raises(ValueError, match="resolution"):
         Middlebury2014(root, resolution="X")
+    (root / "trainingF/Motorcycle/disp0.pfm").unlink()
+    with pytest.raises(ValueError, match=r"Motorcycle/disp0.pfm \(or disp0GT.pfm\)"):
+        Middlebury2014(root)
     (root / "trainingF/Adirondack/im1.png").unlink()
     with pytest.raises(ValueError, match="Adirondack/im1.png"):
         Middlebury2014(root)
@@ -206,6 +210,23 @@ def test_transform_generator_depends_on_seed_index_epoch_only(trees):
     assert any(not torch.equal(other_seed[i].left, first[i]) for i in range(4))
     data.set_epoch(0)
     assert all(torch.equal(data[i].left, first[i]) for i in range(4))
+
+
+def test_each_dataset_class_draws_its_own_augmentations(trees):
+    classes = (StereoDataset, FlyingShapes, FlyingThings3D, Middlebury2014, KITTI2015)
+    assert len({cls.stream for cls in classes}) == len(classes)
+    things = FlyingThings3D(trees.flyingthings(), seed=3)
+    kitti = KITTI2015(trees.kitti(), seed=3)
+    assert things.generator(0).initial_seed() != kitti.generator(0).initial_seed()
+
+
+@pytest.mark.parametrize("seed", [-1, 1.5, True, "3"])
+def test_a_bad_seed_is_refused_when_the_dataset_is_made(trees, seed):
+    with pytest.raises(ValueError, match="seed must be an int >= 0"):
+        KITTI2015(trees.kitti(), seed=seed)
+    with pytest.raises(ValueError, match="seed must be an int >= 0"):
+        FlyingShapes(length=1, seed=seed)
+    assert KITTI2015(trees.kitti(), seed=np.int64(2)).seed == 2
 
 
 def test_new_dataset_is_a_few_lines(tmp_path):

@@ -4,6 +4,7 @@ import pytest
 import torch
 from focused_stereo.data import transforms as T
 from focused_stereo.data.datasets import StereoSample
+from focused_stereo.data.flying_shapes import FlyingShapes
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -32,7 +33,10 @@ def test_random_crop_same_window_everywhere_and_deterministic():
     assert torch.equal(out.right, sample.right[:, window[0], window[1]])
     assert torch.equal(out.disparity, sample.disparity[:, window[0], window[1]])
     assert torch.equal(out.valid, sample.valid[:, window[0], window[1]])
-    assert torch.equal(out.meta["occluded"], ~out.valid) and out.meta["ndisp"] == 64
+    # the no-match map gains the pixels whose match left the cropped right view
+    match = torch.arange(7) - out.disparity
+    assert torch.equal(out.meta["occluded"], ~out.valid | (match < 0) | (match > 6))
+    assert out.meta["ndisp"] == 64
     again = crop(sample, generator=torch.Generator().manual_seed(3))
     assert torch.equal(again.left, out.left)
     offsets = {
@@ -40,6 +44,19 @@ def test_random_crop_same_window_everywhere_and_deterministic():
         for s in range(40)
     }
     assert len(offsets) > 10  # the window moves, covering many of the 4 * 6 positions
+
+
+def test_random_crop_marks_matches_that_leave_the_cropped_view_on_flying_shapes():
+    sample = FlyingShapes(size=(32, 64), max_disparity=16.0, length=1)[0]
+    full_match = torch.arange(64) - sample.disparity
+    assert torch.equal(sample.meta["out_of_frame"], (full_match < 0) | (full_match > 63))
+    for seed in range(5):
+        out = T.RandomCrop((32, 32))(sample, generator=torch.Generator().manual_seed(seed))
+        match = torch.arange(32) - out.disparity
+        out_of_crop = (match < 0) | (match > 31)
+        assert out_of_crop.any()
+        assert torch.equal(out.meta["out_of_frame"], out_of_crop)  # the map FlyingShapes would draw
+        assert (out.meta["occluded"] >= out_of_crop).all()
 
 
 def test_random_crop_constructor_generator_and_errors():

@@ -18,6 +18,7 @@ Adding a dataset is a subclass with a ``layout`` string (shown when files are mi
 
 from __future__ import annotations
 
+import numbers
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -103,7 +104,9 @@ class StereoDataset(Dataset[StereoSample]):
     """
 
     layout: ClassVar[str] = ""
-    stream: ClassVar[int] = 0  # keeps generators of different datasets apart for the same seed
+    # The class's own number in every generator's seed, so that two datasets with the same seed
+    # (e.g. concatenated) do not draw the same augmentations; a subclass sets a new one.
+    stream: ClassVar[int] = 0
 
     def __init__(
         self,
@@ -113,6 +116,9 @@ class StereoDataset(Dataset[StereoSample]):
         seed: int = 0,
     ) -> None:
         self.transform = transform
+        # numpy's SeedSequence would refuse a bad seed only at the first transformed sample.
+        if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
+            raise ValueError(f"{type(self).__name__}: seed must be an int >= 0, got {seed!r}")
         self.seed = int(seed)
         self.epoch = 0
         self.root = None if root is None else Path(root)
@@ -245,6 +251,7 @@ class FlyingThings3D(StereoDataset):
     malformed); a mismatch raises ValueError naming the files.
     """
 
+    stream = 2
     layout = """\
 frames_cleanpass/ (or frames_finalpass/)
   TRAIN/ TEST/
@@ -313,6 +320,7 @@ class Middlebury2014(StereoDataset):
     when it loads (its calibration would be that of another resolution).
     """
 
+    stream = 3
     layout = """\
 trainingF/ trainingH/ trainingQ/      (or, for resolution "F", the scene folders directly)
   <Scene>/
@@ -359,7 +367,7 @@ trainingF/ trainingH/ trainingQ/      (or, for resolution "F", the scene folders
             calib = folder / "calib.txt"
             absent = [str(p) for p in (right, calib) if not p.is_file()]
             if not ground_truth:
-                absent.append(str(folder / "disp0.pfm"))
+                absent.append(f"{folder / 'disp0.pfm'} (or disp0GT.pfm)")
             if absent:
                 raise ValueError(f"scene {folder} is incomplete, missing: {', '.join(absent)}")
             pairs.append(PairFiles(folder.name, folder / "im0.png", right, ground_truth[0], {}))
@@ -399,6 +407,7 @@ class KITTI2015(StereoDataset):
     (0 = background, > 0 = foreground object) for the D1-bg / D1-fg split.
     """
 
+    stream = 4
     layout = """\
 training/
   image_2/000000_10.png ...   (left)

@@ -672,8 +672,6 @@ class FlyingShapes(StereoDataset):
             raise ValueError(f"size must be at least 2x2, got {size}")
         if not 0 < max_disparity < 2 * width:
             raise ValueError(f"max_disparity must be in (0, 2 * width), got {max_disparity}")
-        if seed < 0:
-            raise ValueError(f"seed must be >= 0, got {seed}")
         super().__init__(transform=transform, seed=seed)
         self.split, self.length, self.size = split, int(length), (height, width)
         self.max_disparity = float(max_disparity)

@@ -3,10 +3,14 @@
 A transform is called as ``transform(sample, generator=g)`` and returns a new sample. Random
 transforms draw only from the generator given at the call, else from the one given at
 construction, else from torch's default generator. Datasets always pass a per-index generator
-(see :class:`~focused_stereo.data.datasets.StereoDataset`).
+(see :class:`~focused_stereo.data.datasets.StereoDataset`). A generator given at construction
+suits a single process only: every ``DataLoader`` worker gets its own copy of it, and the workers
+would then repeat each other's draws.
 
 Geometric transforms also apply to the per-pixel entries of ``meta``: every tensor whose last two
-dimensions equal the image size (e.g. ``"occluded"``, ``"obj_map"``).
+dimensions equal the image size (e.g. ``"occluded"``, ``"obj_map"``). Its other entries describe
+the sample as it was loaded; e.g. Middlebury's ``"ndisp"`` and ``"doffs"`` stay in pixels of the
+original resolution after :class:`Resize`.
 """
 
 from __future__ import annotations
@@ -63,9 +67,16 @@ class Compose:
         return f"Compose({self.transforms!r})"
 
 
+# Per-pixel meta that marks left pixels without a match in the right view (FlyingShapes' maps):
+# a crop of both views adds the pixels whose match x - d now falls outside the cropped right view.
+_NO_MATCH_KEYS = ("occluded", "out_of_frame")
+
+
 class RandomCrop:
     """Crop the same random ``(height, width)`` window from both views and all per-pixel maps.
 
+    The no-match maps ``meta["occluded"]`` and ``meta["out_of_frame"]``, where present, also gain
+    the pixels whose match ``x - d`` falls outside ``[0, width - 1]`` of the cropped right view.
     Raises ValueError when the sample is smaller than the crop.
     """
 
@@ -88,13 +99,15 @@ class RandomCrop:
         def crop(x: torch.Tensor) -> torch.Tensor:
             return x[..., top : top + crop_h, left : left + crop_w]
 
-        return StereoSample(
-            crop(sample.left),
-            crop(sample.right),
-            crop(sample.disparity),
-            crop(sample.valid),
-            _spatial_meta(sample, crop),
-        )
+        disparity, meta = crop(sample.disparity), _spatial_meta(sample, crop)
+        if any(key in meta for key in _NO_MATCH_KEYS):
+            match = torch.arange(crop_w, dtype=disparity.dtype) - disparity
+            out_of_crop = (match < 0) | (match > crop_w - 1)
+            for key in _NO_MATCH_KEYS:
+                if key in meta:
+                    meta[key] = meta[key] | out_of_crop
+        return StereoSample(crop(sample.left), crop(sample.right), disparity, crop(sample.valid),
+                            meta)
 
     def __repr__(self) -> str:
         return f"RandomCrop({self.size})"
