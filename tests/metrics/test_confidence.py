@@ -9,6 +9,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from focused_loss.metrics import (
+    ConfidenceEvaluator,
     auc,
     auc_ratio,
     ause,
@@ -20,6 +21,7 @@ from focused_loss.metrics import (
     roc_curve,
     sparsification_curve,
 )
+from focused_loss.metrics.confidence import exceeds
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 TIES = ["average", "include", "sort"]
@@ -344,3 +346,40 @@ def test_layout_and_autograd_do_not_matter(reference):
     got = roc_curve(strided[0].requires_grad_(), strided[1], mask=strided[2])
     np.testing.assert_allclose(got.numpy(), want, rtol=0, atol=1e-12)
     assert not got.requires_grad
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32, torch.float64])
+def test_an_error_is_wrong_exactly_when_it_exceeds_the_threshold_as_a_real_number(dtype):
+    # 0.3 rounds up in float32 and float16: an error equal to that rounding exceeds 0.3
+    error = torch.tensor([0.3, 0.1], dtype=dtype)
+    expected = 0.5 if float(error[0].double()) > 0.3 else 0.0
+    assert float(roc_curve(torch.tensor([1.0, 0.5]), error, densities=[1.0], threshold=0.3)[0]) \
+        == expected
+    assert float(oracle_roc_curve(error, densities=[1.0], threshold=0.3)[0]) == expected
+    evaluator = ConfidenceEvaluator(threshold=0.3)
+    evaluator.update(torch.tensor([[1.0, 0.5]]), error[None])
+    assert evaluator.compute()["error_rate"] == expected
+
+
+@given(st.lists(st.floats(0, 10, width=32), min_size=1, max_size=20),
+       st.floats(0, 10, allow_nan=False))
+def test_exceeds_agrees_with_float64(values, limit):
+    for dtype in (torch.float16, torch.float32, torch.float64):
+        error = torch.tensor(values).to(dtype)
+        assert torch.equal(exceeds(error, limit), error.double() > limit)
+
+
+def test_ause_is_never_negative():
+    # Both curves sum the same pixels in different orders; the rounding must not show below 0.
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(100):
+        error = torch.rand(257, dtype=torch.float64, generator=generator) * 10
+        assert float(ause(torch.exp(-error), error)) >= 0.0
+
+
+@pytest.mark.parametrize(("eps", "low", "high"),
+                         [(0.05, 1.017, 1.0172), (0.1, 1.0085, 1.0087), (0.3, 1.002, 1.0031),
+                          (0.5, 1.002, 1.0031), (0.9, 1.002, 1.0031), (1.0, 1.0526, 1.0527)])
+def test_the_documented_closed_form_ratio_of_an_oracle(eps, low, high):
+    # docs/evaluation.rst and the ConfidenceEvaluator docstring quote these values
+    assert low <= float(optimal_auc(eps) / oracle_auc(eps)) <= high

@@ -76,12 +76,38 @@ def test_halves_merge_to_whole(pair, how):
 
 
 def test_states_are_the_evaluators_sums_reduced_by_sum(tm):
-    from torchmetrics.utilities.data import dim_zero_sum
+    from torchmetrics.utilities.data import dim_zero_max, dim_zero_sum
 
     metric, evaluator = tm.ConfidenceAUC(), ConfidenceEvaluator()
-    sums = set(evaluator.state_dict()) - set(evaluator._config())
-    assert set(metric.metric_state) == sums
+    config = evaluator._config()
+    sums = set(evaluator.state_dict()) - set(config)
+    settings = {f"setting_{name}" for name in config}
+    assert set(metric.metric_state) == sums | settings
     assert all(metric._reductions[name] is dim_zero_sum for name in sums)
+    # the settings are constant states, equal on every rank
+    assert all(metric._reductions[name] is dim_zero_max for name in settings)
+
+
+def test_a_collection_keeps_metrics_with_other_settings_apart(tm):
+    # MetricCollection shares the state of metrics whose states are equal after the first
+    # update; a first batch with no error between the two thresholds must not merge them.
+    from torchmetrics import MetricCollection
+
+    generator = torch.Generator().manual_seed(0)
+    collection = MetricCollection({"t1": tm.ConfidenceAUC(threshold=1.0),
+                                   "t3": tm.ConfidenceAUC(threshold=3.0)})
+    batches = [(torch.rand(2, 8, 8, generator=generator),
+                torch.where(torch.rand(2, 8, 8, generator=generator) < 0.5, 0.5, 5.0)),
+               (torch.rand(2, 8, 8, generator=generator), torch.full((2, 8, 8), 2.0))]
+    separate = {"t1": tm.ConfidenceAUC(threshold=1.0), "t3": tm.ConfidenceAUC(threshold=3.0)}
+    for confidence, error in batches:
+        collection.update(confidence, error)
+        for metric in separate.values():
+            metric.update(confidence, error)
+    result = collection.compute()
+    for name, metric in separate.items():
+        assert float(result[f"{name}_error_rate"]) == float(metric.compute()["error_rate"])
+    assert float(result["t1_error_rate"]) != float(result["t3_error_rate"])
 
 
 def test_merge_refuses_other_settings(tm):

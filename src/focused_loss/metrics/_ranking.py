@@ -101,6 +101,13 @@ def coarse_buckets(confidence: Tensor) -> Tensor:
     return lead.to(torch.int32)
 
 
+def _index_dtype(num_rows: int, value_dtype: torch.dtype) -> torch.dtype:
+    """The narrowest integer type for the coarse pass's histogram cells: a bool value doubles
+    them (one histogram of (cell, value) pairs, see :func:`_histogram`)."""
+    cells = num_rows * _NUM_COARSE * (2 if value_dtype == torch.bool else 1)
+    return torch.int32 if cells < 2**31 else torch.int64
+
+
 def _histogram(cell: Tensor, value: Tensor, num_slots: int, radix: int) -> tuple[Tensor, Tensor]:
     size = num_slots * radix
     if value.dtype == torch.bool:  # one integer histogram of (cell, value) pairs, both exact
@@ -109,7 +116,9 @@ def _histogram(cell: Tensor, value: Tensor, num_slots: int, radix: int) -> tuple
         pairs = torch.bincount(pairs, minlength=2 * size).view(num_slots, radix, 2)
         return pairs.sum(2), pairs[..., 1].double()
     counts = torch.bincount(cell, minlength=size).view(num_slots, radix)
-    return counts, torch.bincount(cell, weights=value, minlength=size).view(num_slots, radix)
+    # An empty cell gives an int64 bincount even with weights: the sums stay float64.
+    sums = torch.bincount(cell, weights=value, minlength=size).to(torch.float64)
+    return counts, sums.view(num_slots, radix)
 
 
 def split_at_densities(
@@ -126,7 +135,7 @@ def split_at_densities(
         num_images: number of images ``B``.
     """
     num_rows = num_images + 1
-    index_dtype = torch.int32 if num_rows * _NUM_COARSE < 2**31 else torch.int64
+    index_dtype = _index_dtype(num_rows, value.dtype)
     device = confidence.device
     # pixels compete only within their slot (initially: their image)
     cell = coarse_buckets(confidence).to(index_dtype)

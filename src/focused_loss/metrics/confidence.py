@@ -74,6 +74,22 @@ def _grid(owner: str, values, default: Tensor, *, name: str, low_open: bool) -> 
     return grid
 
 
+def exceeds(error: Tensor, limit: float) -> Tensor:
+    """``error > limit`` decided exactly, as in float64, whatever the error's dtype.
+
+    Comparing a float32 error with ``limit`` would round ``limit`` to float32 first, so that an
+    error of 0.30000001 (0.3 in float32) would not exceed 0.3. The largest value of the error's
+    dtype not above ``limit`` gives the exact answer without a float64 copy of the error.
+    """
+    if error.dtype == torch.float64:
+        return error > limit
+    exact = torch.tensor(limit, dtype=torch.float64)
+    below = exact.to(error.dtype)
+    if bool(below.double() > exact):  # rounded up: step down to the value below the limit
+        below = torch.nextafter(below, below.new_tensor(-math.inf))
+    return error > float(below)
+
+
 def as_images(
     owner: str,
     confidence: Tensor | None,
@@ -226,7 +242,7 @@ def roc_curve(
     conf, err, image, num_images = as_images(owner, confidence, error, mask, per_image=False)
     grid = _grid(owner, densities, default_densities(conf.device), name="densities",
                  low_open=True)
-    rates, _, _ = top_means(conf, err > limit, image, num_images, grid, ties)
+    rates, _, _ = top_means(conf, exceeds(err, limit), image, num_images, grid, ties)
     return rates[0]
 
 
@@ -246,7 +262,7 @@ def oracle_roc_curve(
                  low_open=True)
     valid = image == 0
     total = float(valid.sum())
-    num_ok = float((valid & (err <= limit)).sum())
+    num_ok = float((valid & ~exceeds(err, limit)).sum())
     ranks = torch.floor(grid * total + 0.5).clamp(min=1, max=total)
     return (ranks - num_ok).clamp(min=0) / ranks
 
@@ -336,7 +352,9 @@ def oracle_auc(error_rate, densities=None, *, convention: AucConvention = "densi
     :math:`\max(0, p - (1 - \epsilon)) / p`; this is that curve's trapezoid area over the same
     points and convention as an achieved AUC, so that an oracle's ratio is exactly 1 (up to the
     rounding of ``p N`` to whole pixels). :func:`optimal_auc` is the paper's closed form over
-    :math:`[0, 1]`, which an oracle's grid AUC does not reach (its ratio would be up to 1.002).
+    :math:`[0, 1]`, which differs from an oracle's grid AUC: scored against it, an oracle's
+    ratio would be 1.017 at :math:`\epsilon = 0.05`, 1.002-1.003 for :math:`\epsilon` in
+    :math:`[0.3, 0.9]` and 1.053 at :math:`\epsilon = 1` on the paper's grid.
 
     Args:
         error_rate: full-density error rate(s) in ``[0, 1]``, float or floating-point tensor.
@@ -512,7 +530,8 @@ def ause(
                  low_open=False)
     curve = _sparsification(conf, err, image, num_images, grid, "average")
     oracle = _sparsification(-err, err, image, num_images, grid, "average")
-    gap = curve - oracle
+    # Both curves sum the same pixels in different orders: a rounding-sized negative gap is 0.
+    gap = (curve - oracle).clamp_(min=0)
     if normalize:
         mean_error = err[image < num_images].double().mean()
         gap = torch.where(mean_error > 0, gap / mean_error.clamp(min=1e-300),

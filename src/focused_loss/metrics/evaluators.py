@@ -26,6 +26,7 @@ from focused_loss.metrics.confidence import (
     auc,
     auc_ratio,
     default_densities,
+    exceeds,
     optimal_auc,
     oracle_auc,
     top_means,
@@ -174,7 +175,8 @@ class ConfidenceEvaluator(_SummedState):
       paper's ratio, at most 1, exactly 1 for an oracle);
     - ``"auc_opt_closed_form"`` / ``"ratio_closed_form"``: the same with the paper's closed form
       :func:`optimal_auc` over ``[0, 1]`` (the values its tables print; an oracle's ratio comes
-      out up to 0.2 % above 1, since the grid's trapezoids fall short of the integral);
+      out above 1, by 1.7 % at an error rate of 0.05 and 0.2-0.3 % between 0.3 and 0.9, since
+      the grid's trapezoids differ from the integral);
     - ``"auc_opt_pooled"`` / ``"ratio_pooled"``: with :func:`oracle_auc` at the pooled error
       rate;
     - ``"error_rate"``: pooled full-density error rate; ``"error_rate_mean"``: its per-image
@@ -270,7 +272,7 @@ class ConfidenceEvaluator(_SummedState):
         bins = self.bin_index(conf)
         state = self._ensure_state(conf.device)
         grid = self.densities.to(conf.device)
-        wrong = err > self.threshold  # invalid pixels are never counted (image index B)
+        wrong = exceeds(err, self.threshold)  # invalid pixels are never counted (image index B)
         rates, total, num_wrong = top_means(conf, wrong, image, num_images, grid, "average")
         seen = total > 0
         eps = num_wrong / total.clamp(min=1)

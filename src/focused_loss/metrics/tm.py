@@ -38,6 +38,12 @@ class _EvaluatorMetric(Metric, Generic[_Evaluator]):
         self._state_names = tuple(zero)
         for name, default in zero.items():
             self.add_state(name, default=default, dist_reduce_fx="sum")
+        # The settings as constant states as well: a MetricCollection shares one state among
+        # metrics whose states are equal after their first update, so two metrics that differ
+        # only in a setting (e.g. the threshold) would otherwise be merged into one.
+        for name, value in evaluator._config().items():
+            self.add_state(f"setting_{name}", default=value.to(torch.float64),
+                           dist_reduce_fx="max")
 
     def _bound(self) -> _Evaluator:
         """The evaluator, working on this metric's current state tensors.
