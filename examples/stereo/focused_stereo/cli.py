@@ -38,10 +38,21 @@ _Number = TypeVar("_Number", int, float)
 logger = logging.getLogger(__name__)
 
 
+def _message(error: BaseException) -> str:
+    """The error's message; for one that a ``DataLoader`` worker raised, the worker's own message
+    (torch re-raises it as the same type with the worker's traceback as its text)."""
+    text = str(error)
+    if not text.startswith(f"Caught {type(error).__name__} in DataLoader worker process"):
+        return text
+    name = f"\n{type(error).__module__}.{type(error).__qualname__}: "
+    at = text.rfind(name)
+    return text[at + len(name):] if at >= 0 else text
+
+
 def _report(prog: str, error: BaseException) -> None:
     """``<prog>: error: <first line>`` on stderr. Further lines (a dataset error's expected tree)
     follow indented: joined into the error line, the tree would be unreadable."""
-    first, _, rest = str(error).strip().partition("\n")
+    first, _, rest = _message(error).strip().partition("\n")
     print(f"{prog}: error: {first.strip()}", file=sys.stderr)
     if rest.strip():
         print(textwrap.indent(rest.rstrip(), "  "), file=sys.stderr)
@@ -184,9 +195,10 @@ def _train(args: argparse.Namespace) -> int:
         return 0
     run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / Path(args.config).stem
     result = train(cfg, run_dir, resume=args.resume, progress=_progress(args))
-    summary = ", ".join(f"{k}={v:.4g}" for k, v in result.metrics.items())
-    print(f"trained {result.step} steps; checkpoint: {result.checkpoint}"
-          + (f"; validation: {summary}" if summary else ""))
+    if result.main_process:  # under torchrun, one summary rather than one per process
+        summary = ", ".join(f"{k}={v:.4g}" for k, v in result.metrics.items())
+        print(f"trained {result.step} steps; checkpoint: {result.checkpoint}"
+              + (f"; validation: {summary}" if summary else ""))
     return 0
 
 

@@ -5,6 +5,8 @@ Anything else that escapes (a ``RuntimeError`` deep in PyTorch, say) is a bug an
 traceback. Each message names what was wrong and where (the key, the file, the step).
 """
 
+from typing import Any
+
 
 class UserError(Exception):
     """Base of every error the command line prints as one line and exits with code 2."""
@@ -29,3 +31,13 @@ class DeviceError(UserError):
 
 class TrainingError(UserError):
     """Training cannot continue (e.g. a non-finite loss); checkpoints already written are kept."""
+
+
+def read_sample(dataset: Any, index: int, label: str) -> Any:
+    """``dataset[index]``; a ``ValueError`` (a file the loader rejects, a crop larger than the
+    sample) becomes a :class:`DatasetError` that names ``label`` (e.g. ``"dataset 'kitti2015'"``)
+    and the pair. Training, validation and evaluation read their samples through it."""
+    try:
+        return dataset[index]
+    except ValueError as error:
+        raise DatasetError(f"{label}, pair {index}: {error}") from None

@@ -2,6 +2,7 @@
 
 import json
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -178,6 +179,15 @@ def test_demo_test_sized_end_to_end(tmp_path, capsys):
     assert {"baseline (L1)", "focused γ=0", "focused γ=1"} <= set(metrics["models"])
     assert (out / "report.md").is_file() and (out / "roc.png").is_file()
     assert list((out / "panels").glob("*.png"))
+    # Another number of test scenes reuses the trained runs and evaluates on the new set.
+    trained = {path: read_checkpoint(path)["model"] for path in (out / "runs").rglob("last.pt")}
+    assert len(trained) == 4  # the pretrained baseline and three fine-tunes
+    assert main(["demo", "--out", str(out), "--quick", "--iterations", "1",
+                 "--test-images", "3", "--no-progress", "--device", "cpu"]) == 0
+    assert json.loads((out / "metrics.json").read_text())["num_images"] == 3
+    for path, weights in trained.items():
+        again = read_checkpoint(path)["model"]
+        assert all(torch.equal(again[key], value) for key, value in weights.items()), path
 
 
 def test_python_dash_m_and_help(capsys):
@@ -370,6 +380,26 @@ def test_kitti_layout_gives_d1_background_and_foreground(runs, tmp_path, capsys)
     assert main(["evaluate", "--checkpoint", str(_checkpoint(runs, "focused")), "--dataset",
                  "kitti2015", "--root", str(tmp_path / "broken"), "--out", str(out)]) == 2
     assert "obj_map" in _one_line_error(capsys, "evaluate")
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_a_training_sample_that_cannot_be_read_is_a_one_line_error(tmp_path, capsys, workers):
+    # the scenes are 32x64; a DataLoader worker's error arrives wrapped in its traceback
+    assert _train(tmp_path / "run", "data.crop=[100, 100]", f"train.workers={workers}") == 2
+    error = _one_line_error(capsys, "train")
+    assert "dataset 'flying-shapes' (split 'train'), pair " in error
+    assert error.endswith("crop 100x100 larger than sample 32x64")
+
+
+def test_validating_on_a_split_without_ground_truth_is_refused_before_training(tmp_path, capsys):
+    root = tmp_path / "kitti"
+    _kitti_tree(root)
+    for folder in ("image_2", "image_3"):
+        shutil.copytree(root / "training" / folder, root / "testing" / folder)
+    assert _train(tmp_path / "run", "data.dataset=kitti2015", f"data.root={root}",
+                  "data.train_split=training", "data.val_split=testing", "data.crop=null") == 2
+    assert "split 'testing' has no ground truth to validate on" in _one_line_error(capsys, "train")
+    assert not (tmp_path / "run").exists()
 
 
 def test_reproduce_cpu_grid_table(tmp_path, capsys):

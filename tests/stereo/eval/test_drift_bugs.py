@@ -23,7 +23,7 @@ def test_numeric_difficulty_builds_the_test_set_of_training():
     )
     test_set = build_test_set("flying-shapes", None, cfg)
     assert len(test_set) == 2
-    assert test_set.difficulty == build_dataset(cfg, "train").difficulty
+    assert test_set.difficulty == build_dataset(cfg, "train").dataset.difficulty
 
 
 def _row():

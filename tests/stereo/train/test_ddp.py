@@ -26,11 +26,9 @@ from PIL import Image
 
 WORKER = """
 import sys
-import torch
-torch.set_num_threads(1)
-from focused_stereo.training.config import load_config
-from focused_stereo.training.train import train
-train(load_config(sys.argv[1]), sys.argv[2], progress=False)
+from focused_stereo.cli import main
+sys.exit(main(["train", "--config", sys.argv[1], "--run-dir", sys.argv[2], "--no-progress",
+               "--threads", "1"]))
 """
 
 
@@ -88,6 +86,7 @@ def test_two_gloo_processes_match_one_process_on_the_global_batch(tiny_config, t
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     process = subprocess.run(command, env=env, capture_output=True, text=True, timeout=180)
     assert process.returncode == 0, process.stderr[-3000:]
+    assert process.stdout.count("trained 3 steps") == 1  # the main process alone reports
 
     ddp_state = read_checkpoint(tmp_path / "ddp" / "checkpoints" / "last.pt")
     single_state = read_checkpoint(single.checkpoint)

@@ -128,6 +128,38 @@ def test_resuming_a_finished_run_changes_nothing(straight_run, tmp_path):
     assert_same_state(again.checkpoint, result.checkpoint)
 
 
+def _train_records(run_dir):
+    records = map(json.loads, (run_dir / "log.jsonl").read_text().splitlines())
+    return {r["step"]: (r["loss"], r["epe"]) for r in records if r["kind"] == "train"}
+
+
+def test_the_first_record_after_a_resume_is_the_uninterrupted_runs(tiny_config, tmp_path):
+    # Records average log_every steps; a resume at step 3 must carry step 3 into record 4.
+    common = ("data.length=6", "train.log_every=2", "train.ckpt_every=0")
+    train(tiny_config(*common), tmp_path / "straight", progress=False)
+    train(tiny_config(*common, "train.iterations=3"), tmp_path / "resumed", progress=False)
+    train(tiny_config(*common), tmp_path / "resumed", resume=True, progress=False)
+    straight, resumed = _train_records(tmp_path / "straight"), _train_records(tmp_path / "resumed")
+    assert sorted(straight) == sorted(resumed) == [2, 4]
+    assert resumed == straight
+
+
+def test_a_resume_may_change_the_validation_samples_and_validates_again(straight_run, tiny_config,
+                                                                         tmp_path):
+    cfg, result = straight_run
+    copy = tmp_path / "copy"
+    (copy / "checkpoints").mkdir(parents=True)
+    (copy / "checkpoints" / "last.pt").write_bytes(result.checkpoint.read_bytes())
+    more = tiny_config("data.length=6", "train.keep_checkpoints=5", "data.val_length=3")
+    again = train(more, copy, resume=True, progress=False)
+    assert again.step == 4
+    assert_same_state(again.checkpoint, result.checkpoint)  # nothing trained again
+    records = [json.loads(line) for line in (copy / "log.jsonl").read_text().splitlines()]
+    assert [(r["kind"], r["step"]) for r in records] == [("resume", 4), ("val", 4)]
+    assert again.metrics != result.metrics  # validated on three scenes instead of two
+    assert read_checkpoint(again.checkpoint)["metrics"] == again.metrics
+
+
 def test_non_finite_loss_stops_with_the_step_and_keeps_the_last_checkpoint(tiny_config, tmp_path):
     # From the milestone at step 2 on, the learning rate is 1e27: the weights blow up.
     cfg = tiny_config("optim.lr_decay=1e30", "train.iterations=8", "train.keep_checkpoints=0")

@@ -36,7 +36,7 @@ from tqdm import tqdm
 
 from focused_loss.metrics import ConfidenceEvaluator, RegressionEvaluator
 from focused_stereo.data.datasets import StereoSample
-from focused_stereo.errors import ConfigError, DatasetError
+from focused_stereo.errors import ConfigError, DatasetError, read_sample
 from focused_stereo.evaluation.ensemble import confidence_guided_ensemble
 from focused_stereo.evaluation.plots import PanelRow, RocCurve, save_panel, save_roc_plot
 from focused_stereo.evaluation.predict import predict_pair
@@ -246,7 +246,7 @@ def evaluate(
         bar = tqdm(indices, desc="evaluate", unit="pair", disable=not progress or not ctx.is_main,
                    dynamic_ncols=True)
         for index in bar:
-            sample = _load(dataset, index, dataset_name)
+            sample = read_sample(dataset, index, f"dataset '{dataset_name}'")
             panel_rows = _evaluate_pair(sample, loaded, rows, baseline,
                                         resolution=resolution, fraction=ensemble_fraction,
                                         lrc=lrc, device=device)
@@ -267,13 +267,6 @@ def evaluate(
         if staging is not None:
             shutil.rmtree(staging, ignore_errors=True)
     return metrics
-
-
-def _load(dataset: Dataset, index: int, dataset_name: str) -> StereoSample:
-    try:
-        return dataset[index]
-    except ValueError as error:  # a malformed file: the loaders name it
-        raise DatasetError(f"dataset '{dataset_name}', pair {index}: {error}") from None
 
 
 def _staging_parent(out_dir: Path | None) -> Path:

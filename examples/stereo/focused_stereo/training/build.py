@@ -8,7 +8,7 @@ one entry in its registry.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple, TypeVar
@@ -37,7 +37,7 @@ from focused_stereo.data.datasets import (
     StereoSample,
 )
 from focused_stereo.data.flying_shapes import FlyingShapes, available_difficulties
-from focused_stereo.errors import ConfigError, DatasetError
+from focused_stereo.errors import ConfigError, DatasetError, read_sample
 from focused_stereo.models import DispFullNet
 from focused_stereo.training.config import DataConfig, LossConfig, TrainConfig
 
@@ -296,7 +296,20 @@ def build_test_set(name: str, root: Path | None, cfg: TrainConfig) -> Dataset:
 
 
 class _EpochSubset(Subset):
-    """A :class:`~torch.utils.data.Subset` that forwards ``set_epoch`` to its dataset."""
+    """A :class:`~torch.utils.data.Subset` that forwards ``set_epoch`` to its dataset and reads
+    its samples through :func:`~focused_stereo.errors.read_sample` (``label`` names the dataset
+    and split in the message)."""
+
+    def __init__(self, dataset: StereoDataset, indices: Sequence[int], label: str) -> None:
+        super().__init__(dataset, indices)
+        self.label = label
+
+    def __getitem__(self, index):  # type: ignore[override]
+        return read_sample(self.dataset, self.indices[index], self.label)
+
+    def __getitems__(self, indices: list[int]) -> list:
+        # Subset's batched read would go around __getitem__ (torch refuses the override alone).
+        return [self[index] for index in indices]
 
     def set_epoch(self, epoch: int) -> None:
         self.dataset.set_epoch(epoch)
@@ -336,26 +349,31 @@ def build_dataset(cfg: TrainConfig, role: str) -> Dataset[StereoSample]:
         dataset = _make(
             entry.make, data, root, data.train_split, _transform(steps), cfg.train.seed, False
         )
+        label = f"dataset '{data.dataset}' (split '{data.train_split}')"
         if data.holdout:
             _check_holdout(dataset, data)
-            return _EpochSubset(dataset, range(len(dataset) - data.holdout))
-        return dataset
+            return _EpochSubset(dataset, range(len(dataset) - data.holdout), label)
+        return _EpochSubset(dataset, range(len(dataset)), label)
     if role == "val":
         transform = _transform([T.Resize(data.val_resize)] if data.val_resize else [])
+        split = data.train_split if data.holdout else data.val_split
+        dataset = _make(entry.make, data, root, split, transform, cfg.train.seed,
+                        not data.holdout)
         if data.holdout:
-            dataset = _make(
-                entry.make, data, root, data.train_split, transform, cfg.train.seed, False
-            )
             _check_holdout(dataset, data)
             indices = range(len(dataset) - data.holdout, len(dataset))
         else:
-            dataset = _make(
-                entry.make, data, root, data.val_split, transform, cfg.train.seed, True
-            )
             indices = range(len(dataset))
         if data.val_limit is not None:
             indices = indices[: data.val_limit]
-        return _EpochSubset(dataset, indices)
+        # A split without public ground truth (KITTI's testing) would fail only at the end of
+        # training, when validation finds no valid pixel.
+        if dataset.pairs and indices and all(dataset.pairs[i].disparity is None for i in indices):
+            raise DatasetError(
+                f"dataset '{data.dataset}': split '{split}' has no ground truth to validate on; "
+                "set data.val_split to a labelled split, or data.holdout"
+            )
+        return _EpochSubset(dataset, indices, f"dataset '{data.dataset}' (split '{split}')")
     raise ConfigError(f"unknown dataset role '{role}'; available: train, val")
 
 

@@ -11,7 +11,8 @@ reads it back into the training objects::
      "rng": {"python", "numpy", "torch", "cuda"},   # global generator states
      "data": {"seed", "epoch", "batch", "world_size"},  # position in the data stream (a
                                           # function of the step) and the number of processes
-     "metrics": {...}}                    # the last validation's metrics
+     "metrics": {...},                    # the last validation's metrics
+     "log_window": {"loss", "steps", "epe"}}  # sums of the steps since the last train record
 
 ``torch.load`` does not check the CRCs of the zip file ``torch.save`` writes, so damaged bytes
 would load as wrong weights. The file is therefore an envelope around the ``torch.save`` bytes of
@@ -175,6 +176,7 @@ def training_state(
     batches_per_epoch: int,
     world_size: int,
     metrics: dict[str, float],
+    log_window: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The checkpoint payload of a run after ``step`` optimiser steps (see the module docstring);
     the global generators are captured now."""
@@ -192,6 +194,7 @@ def training_state(
         "data": {"seed": config.train.seed, "epoch": epoch, "batch": batch,
                  "world_size": world_size},
         "metrics": metrics,
+        "log_window": log_window,
     }
 
 
@@ -297,9 +300,11 @@ _CONFIDENCE_KEYS = (("model", "confidence_hidden"), *(
 
 
 def config_differences(
-    saved: TrainConfig, current: TrainConfig, sections: Iterable[str]
+    saved: TrainConfig, current: TrainConfig, sections: Iterable[str],
+    ignore: Iterable[str] = (),
 ) -> list[str]:
-    """``"section.key: saved -> current"`` for every differing key in the given sections.
+    """``"section.key: saved -> current"`` for every differing key in the given sections, less
+    the ``"section.key"`` names in ``ignore``.
 
     Keys that configure only the confidence heads and the focused loss (the head shape, the prior,
     the variance map, the logit penalty) are left out when either side has no heads: an L1
@@ -313,11 +318,13 @@ def config_differences(
         for config in (saved_dict, current_dict):
             for section, key in _CONFIDENCE_KEYS:
                 config[section].pop(key)
+    ignored = set(ignore)
     return [
         f"{section}.{key}: {saved_dict[section][key]!r} -> {current_dict[section][key]!r}"
         for section in sections
         for key in saved_dict[section]
         if saved_dict[section][key] != current_dict[section][key]
+        and f"{section}.{key}" not in ignored
     ]
 
 

@@ -74,6 +74,9 @@ logger = logging.getLogger(__name__)
 
 # Sections that fix what a step computes: resuming with other values would not continue the run.
 _RESUME_SECTIONS = ("data", "model", "loss", "optim")
+# Keys that choose only the validation samples: the weights do not depend on them, so a resume
+# may change them (e.g. more test scenes), and the run then validates again at its end.
+_VALIDATION_KEYS = ("data.val_split", "data.val_limit", "data.val_length", "data.val_resize")
 
 
 @dataclass(frozen=True)
@@ -86,12 +89,15 @@ class TrainResult:
             confidence models ``auc_avr``, ``auc_opt``, ``ratio``); empty without validation.
         step: the number of optimiser steps done.
         run_dir: the run folder.
+        main_process: whether this is the main process (rank 0, the one that writes files and
+            reports); always ``True`` without ``torchrun``.
     """
 
     checkpoint: Path
     metrics: dict[str, float] = field(default_factory=dict)
     step: int = 0
     run_dir: Path = Path(".")
+    main_process: bool = True
 
 
 def weights_at(schedule: Sequence[tuple[int, Sequence[float]]], step: int) -> list[float]:
@@ -253,6 +259,10 @@ class _Trainer:
         )
         self.step = 0
         self.metrics: dict[str, float] = {}
+        # The steps since the last train record: their summed loss (the same on every process),
+        # their count, and this process's summed EPE terms; checkpoints keep them.
+        self.window_loss, self.window_steps = 0.0, 0
+        self.window_epe = torch.zeros(2, dtype=torch.float64, device=ctx.device)
         self.log = _Log(run_dir, ctx.is_main)
         self.progress = progress and ctx.is_main
 
@@ -286,7 +296,8 @@ class _Trainer:
         # On the CPU: RNG states must stay there; weights and moments are copied to the device.
         state = read_checkpoint(self.last, map_location="cpu")
         saved: TrainConfig = state["config"]
-        differences = config_differences(saved, cfg, _RESUME_SECTIONS)
+        differences = config_differences(saved, cfg, _RESUME_SECTIONS, ignore=_VALIDATION_KEYS)
+        revalidate = bool(config_differences(saved, cfg, ("data",)))
         for key, old, new in (
             ("train.batch_size", saved.train.batch_size, cfg.train.batch_size),
             ("train.seed", saved.train.seed, cfg.train.seed),
@@ -306,7 +317,15 @@ class _Trainer:
             scheduler=self.scheduler,
             scaler=self.scaler,
         )
-        self.metrics = dict(state.get("metrics", {}))
+        self.metrics = {} if revalidate else dict(state.get("metrics", {}))
+        window = state.get("log_window")
+        if window is not None:
+            self.window_loss, self.window_steps = float(window["loss"]), int(window["steps"])
+            # Saved as the sum over processes: the main process carries it, the others 0, so
+            # the next record's all-reduce gives what an uninterrupted run would log.
+            if self.ctx.is_main:
+                self.window_epe = torch.tensor(window["epe"], dtype=torch.float64,
+                                               device=self.ctx.device)
         if self.ctx.is_main:
             save_config(cfg, self.run_dir / "config.yaml")
             self.log.truncate_after(self.step)
@@ -384,6 +403,7 @@ class _Trainer:
             raise TrainingError(
                 f"non-finite weights after step {self.step}; training stopped, " + self._kept()
             )
+        window_epe = all_reduce_sum(self.window_epe, self.ctx).tolist()  # every process
         if not self.ctx.is_main:
             return
         state = training_state(
@@ -396,6 +416,8 @@ class _Trainer:
             batches_per_epoch=self.batches_per_epoch,
             world_size=self.ctx.world_size,
             metrics=self.metrics,
+            log_window={"loss": self.window_loss, "steps": self.window_steps,
+                        "epe": window_epe},
         )
         atomic_save(state, self.last)
         keep = self.cfg.train.keep_checkpoints
@@ -451,10 +473,9 @@ class _Trainer:
             desc="train",
             dynamic_ncols=True,
         )
-        window_loss, window_steps = 0.0, 0
-        window_epe = torch.zeros(2, dtype=torch.float64, device=ctx.device)
         started, started_step = time.perf_counter(), self.step
-        saved_at = validated_at = self.step
+        validated_at = self.step
+        saved_at: int | None = self.step
         try:
             while self.step < run.iterations:
                 epoch, skip = divmod(self.step, self.batches_per_epoch)
@@ -473,16 +494,17 @@ class _Trainer:
                 for batch in batches:
                     loss, epe_terms = self._train_step(batch)
                     self.step += 1
-                    window_loss, window_steps = window_loss + loss, window_steps + 1
-                    window_epe += epe_terms
+                    self.window_loss += loss
+                    self.window_steps += 1
+                    self.window_epe += epe_terms
                     bar.update(1)
                     if run.log_every and self.step % run.log_every == 0:
-                        total, count = all_reduce_sum(window_epe, ctx).tolist()
+                        total, count = all_reduce_sum(self.window_epe, ctx).tolist()
                         record = {
                             "kind": "train",
                             "step": self.step,
                             "epoch": epoch,
-                            "loss": window_loss / window_steps,
+                            "loss": self.window_loss / self.window_steps,
                             "epe": total / count if count else None,
                             "lr": self.optimizer.param_groups[0]["lr"],
                             "steps_per_s": (self.step - started_step)
@@ -494,8 +516,8 @@ class _Trainer:
                             lr=f"{record['lr']:.2e}",
                             epe=f"{record['epe']:.3f}" if count else "n/a",
                         )
-                        window_loss, window_steps = 0.0, 0
-                        window_epe.zero_()
+                        self.window_loss, self.window_steps = 0.0, 0
+                        self.window_epe.zero_()
                     if run.val_every and self.step % run.val_every == 0:
                         self._validate_and_log()
                         validated_at = self.step
@@ -506,6 +528,7 @@ class _Trainer:
                         break
             if validated_at != self.step or not self.metrics:
                 self._validate_and_log()
+                saved_at = None  # the last checkpoint must carry these metrics
             if saved_at != self.step or not self.last.exists():
                 self.save()
         finally:
@@ -571,6 +594,7 @@ def train(
             metrics=dict(trainer.metrics),
             step=trainer.step,
             run_dir=run_dir,
+            main_process=ctx.is_main,
         )
     finally:
         if trainer is not None:
