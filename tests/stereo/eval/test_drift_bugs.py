@@ -10,11 +10,11 @@ import math
 
 import pytest
 import torch
-from focused_stereo.evaluation.evaluate import _metrics, _Row, _update
+from focused_stereo.evaluation.evaluate import _metrics, _region_masks, _Row, _update
 from focused_stereo.training.build import build_dataset, build_test_set
 from focused_stereo.training.config import load_config
 
-from focused_loss.metrics import RegressionEvaluator, regression_metrics
+from focused_loss.metrics import ConfidenceEvaluator, RegressionEvaluator, regression_metrics
 
 
 def test_numeric_difficulty_builds_the_test_set_of_training():
@@ -43,6 +43,20 @@ def test_infinite_ground_truth_is_skipped_as_by_the_core():
     for key in ("epe", "bad1", "bad3", "bad5"):
         assert entry[key] == pytest.approx(reference[key])
     assert row.disparity.compute()["num_pixels"] == reference["num_valid"] == 3
+
+
+def test_infinite_ground_truth_is_skipped_by_the_confidence_and_region_metrics_too():
+    pred = torch.tensor([[[[1.0, 2.0], [7.0, 9.0]]]])
+    gt = torch.tensor([[[[1.5, math.inf], [3.0, 8.5]]]])
+    valid = torch.ones_like(gt, dtype=torch.bool)
+    occluded = torch.tensor([[[True, True], [False, False]]])
+    regions = _region_masks({"occluded": occluded, "textureless": ~occluded}, valid)
+    row = _Row("model.pt", {}, "heads", RegressionEvaluator(), ConfidenceEvaluator())
+    _update(row, pred, torch.full_like(pred, 0.5), gt, valid, None, regions)
+    pixels, error, _ = row.regions.tolist()[0]  # occluded: the inf pixel is not counted
+    assert (pixels, error) == (1.0, 0.5)
+    assert row.regions[:, :2].tolist() == [[1.0, 0.5], [2.0, 4.5], [0.0, 0.0]]
+    assert row.confidence.compute()["num_pixels"] == 3
 
 
 def test_an_image_without_valid_pixels_is_skipped_with_a_warning():

@@ -1,6 +1,7 @@
 """focused-stereo predict on many pairs (folders, globs, a list file) and the -v/-q logging."""
 
 import logging
+import math
 
 import numpy as np
 import pytest
@@ -134,3 +135,26 @@ def test_cli_bad_pairs_are_one_line_errors(scenes, tmp_path, capsys, pairs, mess
     err = capsys.readouterr().err
     assert err.startswith("focused-stereo predict: error: ") and err.count("\n") == 1
     assert message in err
+
+
+class _NonFinite(torch.nn.Module):
+    """A stand-in network whose disparity is +inf, NaN and 5 px in its first row."""
+
+    def forward(self, left, right):
+        from focused_stereo.models import Prediction
+
+        disparity = torch.full((1, 1, *left.shape[-2:]), 5.0)
+        disparity[0, 0, 0, 0], disparity[0, 0, 0, 1] = math.inf, math.nan
+        return Prediction(disparity, None)
+
+
+def test_a_non_finite_prediction_is_kitti_invalid(tmp_path):
+    from focused_stereo.evaluation.predict import predict_files
+
+    image = np.zeros((2, 3, 3), np.uint8)
+    for name in ("left.png", "right.png"):
+        Image.fromarray(image).save(tmp_path / name)
+    files = predict_files(_NonFinite(), tmp_path / "left.png", tmp_path / "right.png",
+                          tmp_path / "out")
+    row = np.asarray(Image.open(files.disparity_kitti_png))[0]
+    assert row.tolist() == [0, 0, 1280]  # +inf and NaN: 0 ("invalid"); 5 px: 256 * 5

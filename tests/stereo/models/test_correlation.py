@@ -115,3 +115,15 @@ def test_bad_inputs():
         correlation_1d(x, x, -1)
     with pytest.raises(ValueError, match="tile_width"):
         correlation_1d(x, x, 1, tile_width=0)
+
+
+@pytest.mark.parametrize(("left", "right"), [(torch.float64, torch.float32),
+                                             (torch.bfloat16, torch.float32)])
+def test_inputs_of_two_dtypes_give_the_promoted_dtype(left, right):
+    generator = torch.Generator().manual_seed(0)
+    a = torch.randn(1, 4, 3, 9, generator=generator).to(left)
+    b = torch.randn(1, 4, 3, 9, generator=generator).to(right)
+    out = correlation_1d(a, b, 2)
+    expected = correlation_1d_reference(a, b, 2)
+    assert out.dtype == expected.dtype == torch.promote_types(left, right)
+    torch.testing.assert_close(out, expected)

@@ -330,6 +330,9 @@ def _make_rows(loaded: list[_Model], baseline: _Model | None, *, threshold: floa
 
 def _update(row: _Row, disparity: Tensor, confidence: Tensor | None, sample_gt: Tensor,
             valid: Tensor, obj_map: Tensor | None, regions: list[Tensor] | None) -> None:
+    # Valid means the mask and a finite ground truth, for every metric (the regression
+    # evaluator applies the same rule itself); an infinite one would make the error sums NaN.
+    valid = valid & torch.isfinite(sample_gt)
     row.disparity.update(disparity, sample_gt, valid,
                          None if obj_map is None else obj_map > 0)  # KITTI: fg = obj_map > 0
     if row.confidence is None:
@@ -340,6 +343,7 @@ def _update(row: _Row, disparity: Tensor, confidence: Tensor | None, sample_gt: 
     if confidence is not None and row.confidence is not None:
         row.confidence.update(confidence, error, mask=valid)
     if regions is not None:
+        regions = [mask & valid for mask in regions]
         row.regions = row.regions.to(error.device) + _region_sums(regions, error, confidence)
 
 

@@ -162,7 +162,10 @@ def predict_files(
     )
     write_pfm(files.disparity_pfm, disparity)
     save_png(files.disparity_png, disparity_to_color(disparity))
-    write_kitti_disparity(files.disparity_kitti_png, disparity.clamp(*_KITTI_RANGE))
+    # clipped where finite: a non-finite prediction (+inf included) is written as 0, "invalid"
+    finite = torch.isfinite(disparity)
+    write_kitti_disparity(files.disparity_kitti_png,
+                          torch.where(finite, disparity.clamp(*_KITTI_RANGE), disparity))
     if has_confidence:
         confidence = prediction.confidence[0, 0].float().cpu()
         save_png(files.confidence_png, confidence_to_gray(confidence))

@@ -85,6 +85,9 @@ def correlation_1d(
         torch.Size([2, 7, 4, 16])
     """
     _check_inputs(left, right, max_displacement)
+    if left.dtype != right.dtype:  # the promised promoted dtype (autocast has cast both already)
+        dtype = torch.promote_types(left.dtype, right.dtype)
+        left, right = left.to(dtype), right.to(dtype)
     batch, channels, height, width = left.shape
     d = max_displacement
     bands = 2 * d + 1
