@@ -18,6 +18,7 @@ import argparse
 import contextlib
 import logging
 import math
+import shlex
 import sys
 import textwrap
 import warnings
@@ -325,7 +326,8 @@ def _study(args: argparse.Namespace) -> int:
                       gammas=tuple(args.gamma) if args.gamma else STUDY_GAMMAS,
                       iterations=args.iterations, pretrain_iterations=args.pretrain_iterations,
                       test_images=args.test_images,
-                      output=Path(args.json) if args.json else None)
+                      output=Path(args.json) if args.json else None,
+                      command=args.command_line)
     verdicts = study["summary"]["verdicts"]
     for protocol, outcome in verdicts["focused_improves_epe"].items():
         print(f"focused loss lowers EPE ({protocol} protocol): "
@@ -550,6 +552,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         _report(error.prog, error)
         return 2
     command = f"focused-stereo {args.command}"
+    # the whole line, for results that record what wrote them (the study's JSON)
+    args.command_line = shlex.join(["focused-stereo", *(sys.argv[1:] if argv is None else argv)])
     threads = torch.get_num_threads()
     if args.threads is not None:
         torch.set_num_threads(args.threads)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import math
 import multiprocessing
+import platform
 import statistics
 import time
 from collections.abc import Callable, Sequence
@@ -32,13 +33,15 @@ from pathlib import Path
 
 import torch
 
+import focused_loss
+import focused_stereo
 from focused_loss.functional import DEFAULT_LOGIT_PENALTY
 from focused_stereo.errors import ConfigError
 from focused_stereo.evaluation.evaluate import evaluate
 from focused_stereo.files import atomic_write_text
 from focused_stereo.reproduce import CPU_BUDGETS, CpuBudget, GridRun, ablation_grid
 from focused_stereo.training.build import build_test_set
-from focused_stereo.training.config import TrainConfig, updated_config
+from focused_stereo.training.config import TrainConfig, config_to_dict, updated_config
 from focused_stereo.training.train import train
 
 __all__ = ["STUDY_GAMMAS", "run_study", "summarize"]
@@ -179,6 +182,7 @@ def run_study(
     pretrain_iterations: int | None = None,
     test_images: int | None = None,
     output: Path | None = None,
+    command: str | None = None,
 ) -> dict:
     """Runs (or continues) the study into ``out_dir`` and writes its JSON; returns it.
 
@@ -192,6 +196,8 @@ def run_study(
         jobs: runs side by side, one process of one thread each (1: in this process).
         iterations, pretrain_iterations, test_images: replace the budget's (smoke tests).
         output: the JSON file; default ``out_dir/study.json``.
+        command: the command line that asked for the study, recorded in the JSON's
+            ``"provenance"`` with the package versions and the two base configurations.
 
     Raises:
         ConfigError: an unknown budget, fewer than 2 seeds, or ``jobs < 1``.
@@ -262,6 +268,17 @@ def run_study(
         "runs": runs,
         "summary": summarize(runs),
         "paper_table1": PAPER_TABLE1,
+        # What wrote this file. A continued study evaluates every run again but trains only
+        # those without a finished checkpoint; the configs are those of every run of a seed,
+        # less the seed, the pretrained checkpoint and each run's loss and head settings.
+        "provenance": {
+            "command": command,
+            "versions": {"focused_stereo": focused_stereo.__version__,
+                         "focused_loss": focused_loss.__version__,
+                         "torch": torch.__version__, "python": platform.python_version()},
+            "configs": {"pretrain": config_to_dict(pretrain_cfg),
+                        "finetune": config_to_dict(finetune_cfg)},
+        },
     }
     output = out_dir / "study.json" if output is None else Path(output)
     atomic_write_text(output, json.dumps(study, indent=1, ensure_ascii=False) + "\n")
@@ -276,13 +293,14 @@ _T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228)
 
 def t_quantile_975(df: int) -> float:
     """The 97.5 % quantile of Student's t (a table to 10 degrees of freedom, then the
-    Cornish-Fisher expansion, within 0.002)."""
+    Cornish-Fisher expansion to its fourth term, within 0.0002)."""
     if df < 1:
         raise ValueError(f"degrees of freedom must be >= 1, got {df}")
     if df <= len(_T975):
         return _T975[df - 1]
     z = 1.959964
-    return z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+    return (z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+            + (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / (384 * df**3))
 
 
 def _interval(values: Sequence[float]) -> dict:

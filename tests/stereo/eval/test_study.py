@@ -17,12 +17,15 @@ RUN_KEYS = {"model", "gamma", "logit_penalty", "seed", "epe", "bad1", "bad3", "b
             "ensemble_epe", "regions", "hard_over_ordinary_confidence", "train_seconds"}
 
 
+TOY = ["--budget", "quick", "--seeds", "2", "--gamma", "0", "--gamma", "1", "--jobs", "1",
+       "--iterations", "2", "--pretrain-iterations", "2", "--test-images", "2", "--no-progress"]
+
+
 @pytest.fixture(scope="module")
 def toy_study(tmp_path_factory):
     out = tmp_path_factory.mktemp("study")
-    study = run_study(out, budget="quick", seeds=2, gammas=(0.0, 1.0), jobs=1, iterations=2,
-                      pretrain_iterations=2, test_images=2)
-    return out, study
+    assert main(["study", *TOY, "--out", str(out)]) == 0
+    return out, json.loads((out / "study.json").read_text())
 
 
 def test_study_file_has_the_schema_and_its_summary_comes_from_the_runs(toy_study):
@@ -50,6 +53,12 @@ def test_study_file_has_the_schema_and_its_summary_comes_from_the_runs(toy_study
     assert written["summary"] == json.loads(json.dumps(summarize(written["runs"])))
     effect = written["summary"]["logit_penalty_effect"]["focused γ=1, λ=0"]
     assert set(effect) == {"epe", "auc_avr", "ratio", "saturated", "top5_error_rate"}
+    provenance = written["provenance"]
+    assert provenance["command"] == " ".join(["focused-stereo", "study", *TOY, "--out", str(out)])
+    assert set(provenance["versions"]) == {"focused_stereo", "focused_loss", "torch", "python"}
+    finetune = provenance["configs"]["finetune"]
+    assert finetune["train"]["iterations"] == 2 and finetune["model"]["confidence_hidden"] == 32
+    assert provenance["configs"]["pretrain"]["loss"]["name"] == "l1"
 
 
 def test_interrupted_study_continues_without_training_again(toy_study):
@@ -100,10 +109,11 @@ def test_summary_intervals_and_verdicts_by_hand():
     assert worse["verdicts"]["gamma0_best_confidence"]["verdict"] == "does not hold"
 
 
-def test_t_quantile():
+@pytest.mark.parametrize(("df", "exact"), [(11, 2.200985), (12, 2.178813), (15, 2.131450),
+                                           (20, 2.085963), (30, 2.042272), (1000, 1.962339)])
+def test_t_quantile(df, exact):
     assert t_quantile_975(2) == 4.303
-    assert t_quantile_975(30) == pytest.approx(2.042, abs=0.002)
-    assert t_quantile_975(1000) == pytest.approx(1.962, abs=0.002)
+    assert t_quantile_975(df) == pytest.approx(exact, abs=0.0002)  # as the docstring says
 
 
 def test_study_needs_two_seeds_and_a_known_budget(tmp_path):
