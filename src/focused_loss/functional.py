@@ -18,7 +18,9 @@ Implementation notes, shared by every loss here:
 * Elements whose target is NaN or :math:`\pm\infty`, or whose ``mask`` is false / zero, are invalid.
   Non-finite targets are replaced by zero before any further arithmetic and every invalid element
   gets weight zero, so it contributes exactly zero to the loss and to every gradient. A NaN
-  *prediction* is not hidden: it shows in the loss.
+  *prediction*, and a prediction or logit of NaN or :math:`\pm\infty` at a masked element, is not
+  hidden: weights multiply (a zero weight times an infinite term is NaN), so it shows as a NaN
+  loss and gradient. Only the target marks data as missing.
 * The elementwise math and its derivatives are fused into one :class:`torch.autograd.Function`
   that computes the gradients during the forward pass. The only full-size tensors it creates
   and saves for backward are these gradients: one map per input that needs a gradient
@@ -47,6 +49,10 @@ Implementation notes, shared by every loss here:
   unfused composition costs, a forward and a backward with all their full-size intermediates; a
   backward without ``create_graph`` uses the fused gradients only. Under :func:`torch.compile`
   torch itself refuses double backward (AOTAutograd does not support it).
+* The transforms of :mod:`torch.func` (``grad``, ``vmap``, ``jvp``, ``jacrev``) cannot run the
+  fused function itself: its forward computes the gradients from ``ctx``, which those transforms
+  do not allow. Autograd's own tools work: :func:`torch.autograd.grad`, with
+  ``is_grads_batched=True`` or inside ``torch.func.vmap`` for batched vector-Jacobian products.
 * Computation runs in at least float32, also under :class:`torch.autocast`; gradients flow back in
   the inputs' dtypes.
 * Nothing here synchronises with the device. The value checks of ``validate_args=True`` (the
@@ -109,7 +115,8 @@ def reduce_loss(
     than :math:`0/0`. No host synchronisation happens. The focused losses apply exactly this
     reduction inside their fused kernel (so that the per-element map need not be stored);
     ``reduce_loss(loss(..., reduction="none"), weight, "mean", weighted=True)`` equals
-    ``loss(..., reduction="mean")``.
+    ``loss(..., reduction="mean")`` when ``weight`` is the loss's own weight: its mask (1 if none)
+    where the target is finite, 0 where it is NaN or infinite.
 
     Args:
         loss: per-element loss.
@@ -737,10 +744,10 @@ def _linear_power_chunk(spec, pred, target, logits, mask, grad_pred_out, grad_lo
     # default gamma = 1 it shares one log with log b, log(b / max(c, 1 - c)).
     if not compiling:
         # c and 1 - c from one exp, neither by cancellation: with e = exp(l), 1 - c = 1 / (1 + e)
-        # and c = e (1 - c). Capping l one below log(dtype max) keeps e finite; past the cap
-        # 1 - c is below the dtype's smallest normal number either way. Cheaper than two
-        # sigmoids.
-        cap = math.log(torch.finfo(logits.dtype).max) - 1.0
+        # and c = e (1 - c). Capping l at -log(smallest normal number) keeps 1 - c normal, so
+        # that c = e (1 - c) rounds to at most 1; past the cap the true 1 - c is below that
+        # number anyway. Cheaper than two sigmoids.
+        cap = -math.log(torch.finfo(logits.dtype).tiny)
         e = torch.clamp(logits, max=cap, out=scratch[2]).exp_()
     # In eager code the clamp above was the logits' first read. What comes straight from them
     # follows while they are in cache: gamma min(l, 0) less the ridge lambda / 2 l^2 (subtracted
@@ -852,11 +859,18 @@ def _generic_chunk(
         grad_c = torch.rsub(data_term, 1.0, alpha=power).mul_(grad_log_b)
         if logits is not None:
             grad_c.mul_(confidence).mul_(complement)  # dc/dl = c (1 - c)
-        _add_(grad_c, prior_grad)
-        if penalty != 0.0 and logits is not None:
-            grad_c.add_(logit, alpha=penalty)
-        elif penalty != 0.0:  # d logit / dc = 1 / (c (1 - c))
-            grad_c.addcdiv_(logit, prior_c * (1.0 - prior_c), value=penalty)
+            _add_(grad_c, prior_grad)
+            if penalty != 0.0:
+                grad_c.add_(logit, alpha=penalty)
+        else:
+            # The prior and the ridge see the clamped confidence, constant outside
+            # [eps, 1 - eps]: there they add no gradient (as autograd of the formula finds).
+            clamped_terms = torch.zeros_like(grad_c)
+            _add_(clamped_terms, prior_grad)
+            if penalty != 0.0:  # d logit / dc = 1 / (c (1 - c))
+                clamped_terms.addcdiv_(logit, prior_c * (1.0 - prior_c), value=penalty)
+            inside = (confidence_input >= eps) & (confidence_input <= 1.0 - eps)
+            grad_c.add_(clamped_terms.mul_(inside))
         torch.mul(grad_c, weight, out=grad_confidence_out)
     return loss, weight
 

@@ -51,9 +51,10 @@ def optimal_confidence(
 
     and :math:`c^*` is whichever of its roots in :math:`[0, 1]` and the endpoints :math:`0, 1` has
     the lowest loss; :math:`c^* = 1` (an infinite logit) for every
-    :math:`e \le b_{\min} + \gamma / k`. With the default ridge (:math:`\lambda = 0.003`) the
-    optimum is strictly inside :math:`(0, 1)` for every error. For it, and for any other map or
-    prior, a vectorised numeric search is used: the loss is
+    :math:`e \le b_{\min} + \gamma\, b_{\min}^2 / k` (where the derivative at :math:`c = 1`,
+    :math:`k (e - b_{\min}) / b_{\min}^2 - \gamma`, is not positive). With the default ridge
+    (:math:`\lambda = 0.003`) the optimum is strictly inside :math:`(0, 1)` for every error. For
+    it, and for any other map or prior, a vectorised numeric search is used: the loss is
     evaluated on a grid of 129 points spanning :math:`[0, 1]` (endpoints included), then the best
     grid interval is refined by 40 golden-section steps and the refined point is kept only if it
     beats the best grid point. The result is a global minimiser on :math:`[0, 1]` up to the

@@ -39,7 +39,13 @@ __all__ = [
 
 
 class Prior(ABC):
-    """Interface of a confidence prior, applied elementwise."""
+    """Interface of a confidence prior, applied elementwise.
+
+    The built-in priors compute :meth:`grad_neg_log_prob` and :meth:`loss_terms` in closed form
+    for their own :meth:`neg_log_prob` only: in a subclass they fall back to the generic
+    versions here (autograd of :meth:`neg_log_prob`), so a subclass that changes the value gets
+    matching gradients, and may override the others again for speed.
+    """
 
     @abstractmethod
     def neg_log_prob(self, confidence: Tensor, *, logits: Tensor | None = None) -> Tensor:
@@ -125,13 +131,15 @@ class PowerPrior(Prior):
         return torch.xlogy(self.gamma, confidence).neg_()
 
     def grad_neg_log_prob(self, confidence: Tensor, *, logits: Tensor | None = None) -> Tensor:
+        if type(self) is not PowerPrior:  # a subclass may change the value (see Prior)
+            return super().grad_neg_log_prob(confidence, logits=logits)
         if logits is not None:
             # d/dl [-gamma log sigmoid(l)] = -gamma (1 - sigmoid(l)) = -gamma sigmoid(-l)
             return torch.sigmoid(-logits).mul_(-self.gamma)
         return torch.reciprocal(confidence).mul_(-self.gamma)
 
     def loss_terms(self, confidence, *, logits=None, complement=None, need_grad=True):
-        if logits is None or complement is None:
+        if type(self) is not PowerPrior or logits is None or complement is None:
             return super().loss_terms(confidence, logits=logits, need_grad=need_grad)
         return _neg_log_sigmoid(logits, confidence, complement).mul_(self.gamma), (
             complement * -self.gamma if need_grad else None
@@ -160,9 +168,14 @@ class UniformPrior(PowerPrior):
         return torch.zeros_like(confidence if logits is None else logits)
 
     def grad_neg_log_prob(self, confidence: Tensor, *, logits: Tensor | None = None) -> Tensor:
+        if type(self) is not UniformPrior:
+            return super().grad_neg_log_prob(confidence, logits=logits)
         return torch.zeros_like(confidence if logits is None else logits)
 
     def loss_terms(self, confidence, *, logits=None, complement=None, need_grad=True):
+        if type(self) is not UniformPrior:
+            return super().loss_terms(confidence, logits=logits, complement=complement,
+                                      need_grad=need_grad)
         return 0.0, (0.0 if need_grad else None)
 
     def __repr__(self) -> str:
@@ -207,6 +220,8 @@ class BetaPrior(Prior):
         return torch.xlogy(am1, confidence).add_(torch.xlogy(bm1, 1.0 - confidence)).neg_()
 
     def grad_neg_log_prob(self, confidence: Tensor, *, logits: Tensor | None = None) -> Tensor:
+        if type(self) is not BetaPrior:
+            return super().grad_neg_log_prob(confidence, logits=logits)
         am1, bm1 = self.alpha - 1.0, self.beta - 1.0
         if logits is not None:
             # d/dl: -(alpha-1)(1 - c) + (beta-1) c, with c = sigmoid(l)

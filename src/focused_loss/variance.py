@@ -32,7 +32,12 @@ __all__ = [
 
 
 class VarianceMap(ABC):
-    """Interface of a variance map :math:`c \\mapsto b(c)`, applied elementwise."""
+    """Interface of a variance map :math:`c \\mapsto b(c)`, applied elementwise.
+
+    The built-in maps compute :meth:`grad_log_b` and :meth:`loss_terms` in closed form for their
+    own :math:`b(c)` only: in a subclass they fall back to the generic versions here (autograd
+    of :meth:`log_b`), so a subclass that changes the map gets matching gradients.
+    """
 
     @abstractmethod
     def __call__(self, confidence: Tensor) -> Tensor:
@@ -117,9 +122,13 @@ class LinearVariance(VarianceMap):
         return torch.add(self.a, confidence, alpha=-self.k)
 
     def grad_log_b(self, confidence: Tensor) -> Tensor:
+        if type(self) is not LinearVariance:  # the closed form is of this class's own b(c)
+            return super().grad_log_b(confidence)
         return torch.reciprocal(self(confidence)).mul_(-self.k)
 
-    def loss_terms(self, confidence: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def loss_terms(self, confidence: Tensor) -> tuple[Tensor, Tensor, Tensor | float]:
+        if type(self) is not LinearVariance:
+            return super().loss_terms(confidence)
         b = self(confidence)
         inv_b = torch.reciprocal(b)
         return b.log_(), inv_b, inv_b * -self.k
@@ -176,9 +185,13 @@ class ExponentialVariance(VarianceMap):
         return torch.exp(self.log_b(confidence))
 
     def grad_log_b(self, confidence: Tensor) -> Tensor:
+        if type(self) is not ExponentialVariance:
+            return super().grad_log_b(confidence)
         return torch.full_like(confidence, self._slope)
 
-    def loss_terms(self, confidence: Tensor) -> tuple[Tensor, Tensor, float]:
+    def loss_terms(self, confidence: Tensor) -> tuple[Tensor, Tensor, Tensor | float]:
+        if type(self) is not ExponentialVariance:
+            return super().loss_terms(confidence)
         log_b = self.log_b(confidence)
         return log_b, torch.neg(log_b).exp_(), self._slope
 

@@ -105,7 +105,7 @@ class _SubclassedPowerPrior(PowerPrior):
 @pytest.mark.parametrize("reduction", ["mean", "none"])
 def test_closed_form_kernel_matches_generic_kernel(name, gamma, reduction):
     # float32 over more than one CPU chunk (2^17 elements), with extreme logits (around the
-    # closed form's cap of exp's argument, 87.7, too) and float weights.
+    # closed form's cap of exp's argument, 87.3, too) and float weights.
     fn = LOSSES[name][0]
     pred, target, logits, _ = _inputs(shape=(1, 1, 363, 370), dtype=torch.float32, seed=11)
     with torch.no_grad():

@@ -1,0 +1,97 @@
+"""Subclasses of the built-in priors and maps, and probabilities at the clamp: the fused
+gradients are those of the formula of record (autograd of the plain composition, which double
+backward differentiates)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import focused_loss.functional as FF
+from focused_loss import BetaPrior, ExponentialVariance, LinearVariance, PowerPrior, UniformPrior
+
+
+class _DoubledPower(PowerPrior):
+    """Changes only the value: twice the power prior's -log p."""
+
+    def neg_log_prob(self, confidence, *, logits=None):
+        return 2.0 * super().neg_log_prob(confidence, logits=logits)
+
+
+class _TiltedUniform(UniformPrior):
+    def neg_log_prob(self, confidence, *, logits=None):
+        return 0.5 * (confidence if logits is None else torch.sigmoid(logits))
+
+
+class _SquaredBeta(BetaPrior):
+    def neg_log_prob(self, confidence, *, logits=None):
+        return super().neg_log_prob(confidence, logits=logits).square()
+
+
+class _QuadraticLinear(LinearVariance):
+    """b = a - k c^2: changes only the map."""
+
+    def __call__(self, confidence):
+        return self.a - self.k * confidence.square()
+
+
+class _ShiftedExponential(ExponentialVariance):
+    def log_b(self, confidence):
+        return super().log_b(confidence) + 0.25 * confidence.square()
+
+
+def _gradients(loss_fn, pred, target, confidence_input, from_logits, create_graph, **kwargs):
+    key = "logits" if from_logits else "confidence"
+    loss = loss_fn(pred, target, **{key: confidence_input}, reduction="sum", **kwargs)
+    return torch.autograd.grad(loss, (pred, confidence_input), create_graph=create_graph)
+
+
+CASES = [
+    {"prior": _DoubledPower(1.5)},
+    {"prior": _TiltedUniform()},
+    {"prior": _SquaredBeta(2.0, 3.0)},
+    {"variance": _QuadraticLinear(k=2.0, a=3.0)},
+    {"variance": _ShiftedExponential(b_min=1.0, b_max=4.0)},
+]
+
+
+@pytest.mark.parametrize("parts", CASES,
+                         ids=lambda parts: type(next(iter(parts.values()))).__name__)
+@pytest.mark.parametrize("from_logits", [True, False])
+@pytest.mark.parametrize("loss_fn", [FF.focused_l1_loss, FF.focused_l2_loss])
+def test_a_subclass_that_changes_the_value_gets_its_own_gradients(parts, from_logits, loss_fn):
+    generator = torch.Generator().manual_seed(0)
+    pred = torch.randn(3, 7, dtype=torch.float64, generator=generator, requires_grad=True)
+    target = torch.randn(3, 7, dtype=torch.float64, generator=generator)
+    logits = torch.randn(3, 7, dtype=torch.float64, generator=generator)
+    confidence_input = (logits if from_logits else torch.sigmoid(logits)).requires_grad_(True)
+    fused = _gradients(loss_fn, pred, target, confidence_input, from_logits, False, **parts)
+    of_record = _gradients(loss_fn, pred, target, confidence_input, from_logits, True, **parts)
+    for a, b in zip(fused, of_record, strict=True):
+        torch.testing.assert_close(a, b)
+
+
+@pytest.mark.parametrize("penalty", [0.0, FF.DEFAULT_LOGIT_PENALTY])
+def test_probabilities_outside_the_clamp_get_the_gradient_of_the_clamped_formula(penalty):
+    eps = torch.finfo(torch.float32).eps
+    confidence = torch.tensor([0.0, 1e-9, eps, 0.5, 1.0 - eps, 1.0], requires_grad=True)
+    pred, target = torch.zeros(6, requires_grad=True), torch.full((6,), 2.0)
+    fused = _gradients(FF.focused_l1_loss, pred, target, confidence, False, False,
+                       logit_penalty=penalty)
+    of_record = _gradients(FF.focused_l1_loss, pred, target, confidence, False, True,
+                           logit_penalty=penalty)
+    torch.testing.assert_close(fused[1], of_record[1])
+    # outside [eps, 1 - eps] only the map's term remains: -k (1 - e / b) / b with b = 5 - 4 c
+    b = 5.0 - 4.0 * confidence.detach()[[0, 1, 5]]
+    torch.testing.assert_close(fused[1][[0, 1, 5]], -4.0 * (1.0 - 2.0 / b) / b)
+
+
+def test_a_logit_past_the_exp_cap_keeps_the_scale_at_or_above_its_minimum():
+    # above about 87.3 (float32) 1 - c would be subnormal and c = e (1 - c) could exceed 1
+    logits = torch.linspace(80.0, 100.0, 2001)
+    pred = torch.ones(2001, requires_grad=True)
+    FF.focused_l1_loss(pred, torch.zeros(2001), logits=logits, reduction="sum",
+                       prior="uniform", logit_penalty=0.0).backward()
+    # 1 / b with b at most a rounding above b_min = 1, never below it
+    assert float(pred.grad.max()) <= 1.0
+    torch.testing.assert_close(pred.grad, torch.ones(2001), rtol=3e-7, atol=0)
