@@ -865,12 +865,14 @@ def _generic_chunk(
         else:
             # The prior and the ridge see the clamped confidence, constant outside
             # [eps, 1 - eps]: there they add no gradient (as autograd of the formula finds).
-            clamped_terms = torch.zeros_like(grad_c)
-            _add_(clamped_terms, prior_grad)
+            # The clamp left exactly the confidences inside unchanged.
+            inside = torch.eq(confidence_input, prior_c, out=torch.empty_like(grad_c))
+            if isinstance(prior_grad, Tensor):
+                grad_c.addcmul_(prior_grad, inside)
+            elif prior_grad != 0.0:
+                grad_c.add_(inside, alpha=prior_grad)
             if penalty != 0.0:  # d logit / dc = 1 / (c (1 - c))
-                clamped_terms.addcdiv_(logit, prior_c * (1.0 - prior_c), value=penalty)
-            inside = (confidence_input >= eps) & (confidence_input <= 1.0 - eps)
-            grad_c.add_(clamped_terms.mul_(inside))
+                grad_c.addcdiv_(logit.mul_(inside), prior_c * (1.0 - prior_c), value=penalty)
         torch.mul(grad_c, weight, out=grad_confidence_out)
     return loss, weight
 
