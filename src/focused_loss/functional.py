@@ -49,9 +49,9 @@ Implementation notes, shared by every loss here:
   unfused composition costs, a forward and a backward with all their full-size intermediates; a
   backward without ``create_graph`` uses the fused gradients only. Under :func:`torch.compile`
   torch itself refuses double backward (AOTAutograd does not support it).
-* The transforms of :mod:`torch.func` (``grad``, ``vmap``, ``jvp``, ``jacrev``) cannot run the
+* The transforms of ``torch.func`` (``grad``, ``vmap``, ``jvp``, ``jacrev``) cannot run the
   fused function itself: its forward computes the gradients from ``ctx``, which those transforms
-  do not allow. Autograd's own tools work: :func:`torch.autograd.grad`, with
+  do not allow. Autograd's own tools work: ``torch.autograd.grad``, with
   ``is_grads_batched=True`` or inside ``torch.func.vmap`` for batched vector-Jacobian products.
 * Computation runs in at least float32, also under :class:`torch.autocast`; gradients flow back in
   the inputs' dtypes.
