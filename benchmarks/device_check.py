@@ -3,6 +3,9 @@
 Run: ``python benchmarks/device_check.py [--device cuda]`` (a few minutes on one GPU, most of it
 compilation). ``--device cpu`` runs the same checks on the CPU, with bfloat16 as the
 only autocast type and gloo in place of NCCL, to try the script itself where no GPU is lent.
+It imports the project from this checkout, so a machine with torch and the example's
+dependencies needs no install. To keep every line where only the end of the output comes back:
+``set -o pipefail; PYTHONUNBUFFERED=1 python benchmarks/device_check.py 2>&1 | tee LOG``.
 
 Checks, each printed as PASS or FAIL with what it measured:
 
@@ -13,7 +16,8 @@ Checks, each printed as PASS or FAIL with what it measured:
 3. ``torch.compile(FocusedL1())`` on the device equals the eager loss and gradients.
 4. ``focused_stereo.training.train`` for a few steps on the device: AMP float16 (with
    gradient scaling), AMP bfloat16 and channels-last.
-5. The same training under ``torchrun`` with one process (NCCL on CUDA).
+5. The same training under ``torchrun`` with one process: a process group (NCCL on CUDA) and
+   DistributedDataParallel, with the collectives of training and validation.
 
 Timings, side by side in this process: forward + backward of FocusedL1 (logits, mask) against
 ``F.l1_loss`` (no mask) at (8, 1, 384, 768), eager and compiled, with peak memory on CUDA; and one
@@ -28,6 +32,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -38,11 +43,18 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-from focused_stereo.models import DispFullNet
-from focused_stereo.training.config import load_config, save_config
-from focused_stereo.training.train import train
 
-from focused_loss import (
+# This checkout's library and example, ahead of any installed copy: the GPU machine has torch and
+# the example's dependencies, not this project.
+ROOT = Path(__file__).resolve().parents[1]
+SOURCES = [str(ROOT / "src"), str(ROOT / "examples" / "stereo")]
+sys.path[:0] = SOURCES
+
+from focused_stereo.models import DispFullNet  # noqa: E402
+from focused_stereo.training.config import load_config, save_config  # noqa: E402
+from focused_stereo.training.train import train  # noqa: E402
+
+from focused_loss import (  # noqa: E402
     BetaPrior,
     ExponentialVariance,
     FocusedL1,
@@ -72,12 +84,15 @@ SCALE_WEIGHTS = (0.32, 0.16, 0.08, 0.04, 0.02, 0.01, 0.005)
 class Report:
     """Collects PASS / FAIL lines; a check that raises is a FAIL with its traceback."""
 
-    def __init__(self) -> None:
+    def __init__(self, device: torch.device) -> None:
+        self.device = device
         self.failures = 0
 
     def check(self, name: str, fn: Callable[[], str]) -> None:
         try:
             detail = fn()
+            # A CUDA error surfaces at the next synchronisation: in this check, not the next one.
+            synchronize(self.device)
         except Exception:  # a failed check must not hide the ones after it
             self.failures += 1
             print(f"FAIL {name}\n{traceback.format_exc()}", flush=True)
@@ -231,14 +246,29 @@ def check_torchrun(device: torch.device) -> str:
             "-m", "focused_stereo", "train", "--config", str(config_path),
             "--run-dir", str(Path(folder) / "run"), "--no-progress",
         ]
-        done = subprocess.run(command, capture_output=True, text=True, timeout=600)
-        assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-4000:]
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+            [*SOURCES, *filter(None, [os.environ.get("PYTHONPATH")])])}
+        # A session of its own, so that a timeout ends torchrun's worker too, not torchrun alone.
+        process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE,
+                                   stderr=subprocess.PIPE, text=True, start_new_session=True)
+        try:
+            stdout, stderr = process.communicate(timeout=180)
+        except subprocess.TimeoutExpired:
+            os.killpg(process.pid, signal.SIGKILL)
+            stdout, stderr = process.communicate()
+            raise AssertionError("torchrun ran past 180 s\n" + stderr[-4000:]) from None
+        assert process.returncode == 0, stdout[-2000:] + stderr[-4000:]
         assert (Path(folder) / "run" / "checkpoints" / "last.pt").is_file()
-    backend = "NCCL" if device.type == "cuda" else "gloo"
-    return f"torchrun, 1 process ({backend}): 3 steps and a checkpoint"
+    backend = "nccl" if device.type == "cuda" else "gloo"
+    group = f"DistributedDataParallel over 1 process ({backend})"
+    assert group in stderr, stderr[-4000:]
+    return f"torchrun, 1 process: {group}, 3 steps and a checkpoint"
 
 
 def loss_timings(device: torch.device, repeats: int) -> None:
+    # Compiled afresh: after check_compile's graph, a new shape and mask dtype would recompile
+    # it with dynamic shapes, not the static-shape kernel this table is about.
+    torch.compiler.reset()
     shape = (8, 1, 384, 768)
     g = torch.Generator().manual_seed(0)
     pred = torch.randn(shape, generator=g).mul_(10).to(device).requires_grad_(True)
@@ -318,7 +348,7 @@ def main() -> int:
     print(f"device: {name}, torch {torch.__version__}, CUDA {torch.version.cuda}, "
           f"{os.cpu_count()} logical CPUs")
 
-    report = Report()
+    report = Report(device)
     report.check("losses against float64", lambda: check_against_float64(device))
     report.check("autocast", lambda: check_autocast(device))
     report.check("torch.compile", lambda: check_compile(device))

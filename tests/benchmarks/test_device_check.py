@@ -28,7 +28,7 @@ def test_a_raising_check_is_reported_and_counted(capsys):
     spec = importlib.util.spec_from_file_location("device_check", SCRIPT)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    report = module.Report()
+    report = module.Report(module.torch.device("cpu"))
     report.check("fine", lambda: "measured")
     report.check("broken", lambda: 1 / 0)
     out = capsys.readouterr().out

@@ -21,6 +21,11 @@ import torch
 from focused_stereo.data.io import write_kitti_disparity
 from focused_stereo.training.checkpoint import read_checkpoint
 from focused_stereo.training.config import save_config
+from focused_stereo.training.distributed import (
+    all_reduce_sum,
+    init_distributed,
+    shutdown_distributed,
+)
 from focused_stereo.training.train import train
 from PIL import Image
 
@@ -87,6 +92,7 @@ def test_two_gloo_processes_match_one_process_on_the_global_batch(tiny_config, t
     process = subprocess.run(command, env=env, capture_output=True, text=True, timeout=180)
     assert process.returncode == 0, process.stderr[-3000:]
     assert process.stdout.count("trained 3 steps") == 1  # the main process alone reports
+    assert process.stderr.count("DistributedDataParallel over 2 processes (gloo)") == 1
 
     ddp_state = read_checkpoint(tmp_path / "ddp" / "checkpoints" / "last.pt")
     single_state = read_checkpoint(single.checkpoint)
@@ -100,3 +106,26 @@ def test_two_gloo_processes_match_one_process_on_the_global_batch(tiny_config, t
     # Rank 0 alone logs: one record per step.
     log = (tmp_path / "ddp" / "log.jsonl").read_text().splitlines()
     assert [r["step"] for r in map(json.loads, log) if r["kind"] == "train"] == [1, 2, 3]
+
+
+def test_one_process_under_torchrun_joins_a_process_group(monkeypatch):
+    """``torchrun --nproc_per_node=1`` runs the DDP code path, collectives included."""
+    for name, value in {"RANK": "0", "WORLD_SIZE": "1", "LOCAL_RANK": "0",
+                        "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(free_port()),
+                        "TORCHELASTIC_RUN_ID": "test"}.items():
+        monkeypatch.setenv(name, value)
+    ctx = init_distributed("cpu")
+    try:
+        assert ctx.distributed and ctx.owns_group and ctx.world_size == 1
+        assert torch.distributed.get_backend() == "gloo"
+        assert all_reduce_sum(torch.ones(2), ctx).tolist() == [1.0, 1.0]
+    finally:
+        shutdown_distributed(ctx)
+    assert not torch.distributed.is_initialized()
+
+
+def test_a_process_outside_torchrun_runs_alone(monkeypatch):
+    for name in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "TORCHELASTIC_RUN_ID"):
+        monkeypatch.delenv(name, raising=False)
+    ctx = init_distributed("cpu")
+    assert not ctx.distributed and not ctx.owns_group and not torch.distributed.is_initialized()

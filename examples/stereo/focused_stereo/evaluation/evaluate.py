@@ -111,7 +111,8 @@ def _context() -> DistContext:
     if torch.distributed.is_available() and torch.distributed.is_initialized():
         return DistContext(rank=torch.distributed.get_rank(),
                            world_size=torch.distributed.get_world_size(),
-                           local_rank=int(os.environ.get("LOCAL_RANK", 0)))
+                           local_rank=int(os.environ.get("LOCAL_RANK", 0)),
+                           distributed=True)
     return DistContext()
 
 

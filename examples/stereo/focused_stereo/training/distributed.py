@@ -2,8 +2,9 @@
 
 ``torchrun --nproc_per_node=N ...`` sets ``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``,
 ``MASTER_ADDR`` and ``MASTER_PORT``; :func:`init_distributed` reads them and joins the process
-group (NCCL on CUDA, gloo on CPU). Without them everything here degrades to a single process, so
-the training loop has one code path.
+group (NCCL on CUDA, gloo on CPU), one process under torchrun included, so that
+``--nproc_per_node=1`` runs the same DDP code as several. Without torchrun everything here
+degrades to a single process, so the training loop has one code path.
 """
 
 from __future__ import annotations
@@ -36,16 +37,13 @@ class DistContext:
     world_size: int = 1
     local_rank: int = 0
     device: torch.device = torch.device("cpu")
+    distributed: bool = False  # a process group runs: collectives, DDP and barriers are used
     owns_group: bool = False  # this context joined the process group (and should leave it)
 
     @property
     def is_main(self) -> bool:
         """Rank 0 writes logs and checkpoints."""
         return self.rank == 0
-
-    @property
-    def distributed(self) -> bool:
-        return self.world_size > 1
 
 
 _DEVICE_NAME = re.compile(r"auto|cpu|cuda(:[0-9]+)?")
@@ -90,6 +88,9 @@ def _env_int(name: str, default: int) -> int:
 def init_distributed(device: str, *, what: str = "device") -> DistContext:
     """Join the process group described by the torchrun environment (or run alone).
 
+    Under torchrun the group is joined for any world size, one process included; a group that
+    the caller already started is used as it is.
+
     Args:
         device: the configured device (``"auto"``, ``"cpu"``, ``"cuda"``, ``"cuda:N"``).
         what: where ``device`` comes from, for error messages (``"train.device"``...).
@@ -101,7 +102,8 @@ def init_distributed(device: str, *, what: str = "device") -> DistContext:
     rank = _env_int("RANK", 0)
     local_rank = _env_int("LOCAL_RANK", 0)
     resolved = resolve_device(device, local_rank, what=what)
-    owns_group = world_size > 1 and not dist.is_initialized()
+    launched = world_size > 1 or dist.is_torchelastic_launched()
+    owns_group = launched and not dist.is_initialized()
     if owns_group:
         if resolved.type == "cuda":
             torch.cuda.set_device(resolved)
@@ -115,6 +117,7 @@ def init_distributed(device: str, *, what: str = "device") -> DistContext:
         world_size=world_size,
         local_rank=local_rank,
         device=resolved,
+        distributed=dist.is_initialized(),
         owns_group=owns_group,
     )
 

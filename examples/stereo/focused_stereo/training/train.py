@@ -289,6 +289,10 @@ class _Trainer:
         if ctx.distributed:
             device_ids = [ctx.device.index] if ctx.device.type == "cuda" else None
             self.model = DistributedDataParallel(self.model, device_ids=device_ids)
+            if ctx.is_main:
+                logger.info("DistributedDataParallel over %d process%s (%s)", ctx.world_size,
+                            "" if ctx.world_size == 1 else "es",
+                            torch.distributed.get_backend())
         barrier(ctx)
 
     def _resume(self) -> None:
