@@ -14,12 +14,13 @@ makes :math:`c^*(e)` the reference for reading learned confidence maps.
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import torch
 from torch import Tensor
 
 from ._checks import real_parameter, tensor_parameter
-from .functional import DEFAULT_LOGIT_PENALTY
+from .functional import DEFAULT_LOGIT_PENALTY, _linear_power
 from .priors import PowerPrior, Prior
 from .priors import resolve as resolve_prior
 from .variance import LinearVariance, VarianceMap
@@ -41,8 +42,9 @@ def optimal_confidence(
 ) -> Tensor:
     r"""Elementwise :math:`c^*(e) = \arg\min_{c \in [0,1]} \ell(c)`, the loss above.
 
-    With ``logit_penalty=0`` (the paper's loss), for ``LinearVariance`` with ``PowerPrior``
-    (including ``UniformPrior``), setting
+    With ``logit_penalty=0`` (the paper's loss), for ``LinearVariance`` with ``PowerPrior`` or
+    ``UniformPrior`` (these classes exactly: a subclass, which may change their values, gets the
+    search below), setting
     :math:`d\ell/dc = 0` and multiplying by :math:`c\, b(c)^2` gives the quadratic
 
     .. math::
@@ -104,10 +106,11 @@ def optimal_confidence(
     dtype = torch.promote_types(error.dtype, torch.float32)
     e = error.detach().to(dtype).abs()
     with torch.no_grad():
-        if penalty == 0.0 and type(variance_map) is LinearVariance and isinstance(
-            prior_obj, PowerPrior
-        ):
-            c = _closed_form(e, variance_map, prior_obj.gamma)
+        # The closed form holds for the paper's map and prior exactly, as the loss's fused
+        # kernel: a subclass may change their values.
+        paper = _linear_power(variance_map, prior_obj)
+        if penalty == 0.0 and paper is not None:
+            c = _closed_form(e, cast(LinearVariance, variance_map), paper.gamma)
         else:
             c = _numeric(e, variance_map, prior_obj, penalty)
         # Every candidate's loss is inf there, so the search alone would pick one arbitrarily.

@@ -146,3 +146,20 @@ def test_closed_form_survives_huge_errors(gamma, dtype):
     e = torch.tensor([1e6, 1e30, 3e38], dtype=dtype)
     c = optimal_confidence(e, prior=PowerPrior(gamma), logit_penalty=0.0)
     torch.testing.assert_close(c, gamma * 25.0 / 4.0 / e, rtol=1e-4, atol=0.0)
+
+
+def test_a_subclass_of_the_paper_prior_gets_the_search():
+    """The closed form is the paper's prior's; a subclass that changes its value must not get it."""
+
+    class ConfidenceAverse(PowerPrior):
+        def neg_log_prob(self, confidence, *, logits=None):
+            return -3.0 * torch.log1p(-confidence.clamp(max=1.0 - 1e-12))
+
+    vmap, prior = LinearVariance(4.0, 5.0), ConfidenceAverse(1.0)
+    e = torch.tensor([0.1, 0.5, 1.0, 3.0], dtype=torch.float64)
+    c_star = optimal_confidence(e, variance=vmap, prior=prior, logit_penalty=0.0)
+    grid = torch.linspace(0.0, 1.0, 4001, dtype=torch.float64)
+    exact = e[:, None] / vmap(grid) + vmap.log_b(grid) + prior.neg_log_prob(grid)
+    at_star = e / vmap(c_star) + vmap.log_b(c_star) + prior.neg_log_prob(c_star)
+    assert torch.all(at_star <= exact.min(dim=1).values + 1e-9)
+    assert torch.all(c_star < 0.01)  # the parent's closed form gives 1 for the small errors
