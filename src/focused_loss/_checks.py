@@ -16,6 +16,7 @@ import torch
 from torch import Tensor
 
 __all__ = [
+    "bool_parameter",
     "broadcastable",
     "int_parameter",
     "real_parameter",
@@ -23,7 +24,19 @@ __all__ = [
     "tensor_values",
 ]
 
-TensorKind = Literal["floating-point", "bool", "bool or floating-point"]
+TensorKind = Literal["floating-point", "bool", "bool or floating-point", "real"]
+
+
+def bool_parameter(owner: str, name: str, value: object) -> bool:
+    """``value``, checked to be a bool: a flag given as a string (``full="no"``) or a number
+    would otherwise count as true or false by Python's truth value.
+
+    Raises:
+        TypeError: ``value`` is not a bool.
+    """
+    if not isinstance(value, bool):
+        raise TypeError(f"{owner}: {name} must be True or False, got {value!r}")
+    return value
 
 
 def real_parameter(
@@ -71,7 +84,8 @@ def int_parameter(owner: str, name: str, value: object, *, at_least: int | None 
 def tensor_parameter(
     owner: str, name: str, value: object, *, kind: TensorKind = "floating-point"
 ) -> Tensor:
-    """``value``, checked to be a tensor of the dtype ``kind`` (integers and complex are none).
+    """``value``, checked to be a tensor of the dtype ``kind``: "real" is floating-point or
+    integer; complex is none of them.
 
     Raises:
         TypeError: ``value`` is not a tensor, or not of that kind.
@@ -79,8 +93,13 @@ def tensor_parameter(
     if not isinstance(value, Tensor):
         raise TypeError(f"{owner}: {name} must be a tensor, got {type(value).__name__}")
     floating, boolean = value.is_floating_point(), value.dtype == torch.bool
-    if not ((floating and kind != "bool") or (boolean and kind != "floating-point")):
-        raise TypeError(f"{owner}: {name} must be a {kind} tensor, got {value.dtype}")
+    if kind == "real":
+        ok = not boolean and not value.is_complex()
+    else:
+        ok = (floating and kind != "bool") or (boolean and kind != "floating-point")
+    if not ok:
+        what = "real (floating-point or integer)" if kind == "real" else kind
+        raise TypeError(f"{owner}: {name} must be a {what} tensor, got {value.dtype}")
     return value
 
 

@@ -74,7 +74,13 @@ from torch.utils.checkpoint import (
     create_selective_checkpoint_contexts,
 )
 
-from ._checks import broadcastable, real_parameter, tensor_values
+from ._checks import (
+    bool_parameter,
+    broadcastable,
+    real_parameter,
+    tensor_parameter,
+    tensor_values,
+)
 from .priors import PowerPrior, Prior, UniformPrior
 from .priors import resolve as resolve_prior
 from .variance import LinearVariance, VarianceMap
@@ -142,12 +148,10 @@ def reduce_loss(
     """
     if reduction not in _REDUCTIONS:
         raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
-    if not isinstance(loss, Tensor) or not loss.is_floating_point():
-        raise TypeError("reduce_loss: loss must be a floating-point tensor")
+    tensor_parameter("reduce_loss", "loss", loss)
+    bool_parameter("reduce_loss", "weighted", weighted)
     if weight is not None:
-        if not isinstance(weight, Tensor) or not (weight.dtype == torch.bool
-                                                  or weight.is_floating_point()):
-            raise TypeError("reduce_loss: weight must be a bool or floating-point tensor")
+        tensor_parameter("reduce_loss", "weight", weight, kind="bool or floating-point")
         # A weight that broadcasts the loss *up* would count each element several times.
         broadcastable("reduce_loss", "weight", weight, loss.shape, to="loss")
         if not torch.compiler.is_compiling():
@@ -235,6 +239,9 @@ def focused_l1_loss(
         - output: scalar, or :math:`(*)` for ``reduction="none"``.
 
     Raises:
+        TypeError: an input that is not a tensor or has a wrong dtype (``pred``, ``confidence``
+            and ``logits`` floating point, ``target`` real, ``mask`` bool or floating point),
+            or a flag that is not a bool.
         ValueError: for shape mismatches, for giving both or neither of ``confidence`` and
             ``logits``, for an unknown reduction, and (with ``validate_args``, on the CPU) for
             bad values.
@@ -325,6 +332,7 @@ def masked_l1_loss(
             losses (e.g. inside :class:`~focused_loss.MultiScaleLoss`).
 
     Raises:
+        TypeError: as :func:`focused_l1_loss`.
         ValueError: if ``confidence`` or ``logits`` is given, and for shape mismatches.
 
     Example:
@@ -363,6 +371,8 @@ def _focused(
     if reduction not in _REDUCTIONS:
         raise ValueError(f"{name}: reduction must be one of {_REDUCTIONS}, got {reduction!r}")
     confidence_input = _check_inputs(name, kind, pred, target, confidence, logits, mask)
+    bool_parameter(name, "full", full)
+    bool_parameter(name, "validate_args", validate_args)
     if not torch.compiler.is_compiling():  # the modules check it once, at construction
         logit_penalty = real_parameter(name, "logit_penalty", logit_penalty, at_least=0.0)
     if validate_args and not torch.compiler.is_compiling():
@@ -893,10 +903,8 @@ def _check_inputs(
     mask: Tensor | None,
 ) -> Tensor | None:
     """Shape and type checks (free: no device synchronisation). Returns confidence or logits."""
-    if not isinstance(pred, Tensor) or not pred.is_floating_point():
-        raise ValueError(f"{name}: pred must be a floating-point tensor")
-    if not isinstance(target, Tensor):
-        raise ValueError(f"{name}: target must be a tensor")
+    tensor_parameter(name, "pred", pred)
+    tensor_parameter(name, "target", target, kind="real")
     if target.shape != pred.shape:
         raise ValueError(
             f"{name}: target of shape {tuple(target.shape)} does not match pred of shape "
@@ -911,14 +919,10 @@ def _check_inputs(
         arg, confidence_input = (
             ("confidence", confidence) if confidence is not None else ("logits", logits)
         )
-        if not isinstance(confidence_input, Tensor) or not confidence_input.is_floating_point():
-            raise ValueError(f"{name}: {arg} must be a floating-point tensor")
+        confidence_input = tensor_parameter(name, arg, confidence_input)
         broadcastable(name, arg, confidence_input, pred.shape, to="pred")
     if mask is not None:
-        if not isinstance(mask, Tensor):
-            raise ValueError(f"{name}: mask must be a bool or floating-point tensor")
-        if mask.dtype != torch.bool and not mask.is_floating_point():
-            raise ValueError(f"{name}: mask must be bool or floating point, got {mask.dtype}")
+        tensor_parameter(name, "mask", mask, kind="bool or floating-point")
         broadcastable(name, "mask", mask, pred.shape, to="pred")
     return confidence_input
 

@@ -7,7 +7,7 @@ from collections.abc import Callable
 from torch import Tensor, nn
 
 from . import functional as F
-from ._checks import real_parameter
+from ._checks import bool_parameter, real_parameter
 from .functional import _REDUCTIONS, Reduction
 from .priors import Prior
 from .priors import resolve as resolve_prior
@@ -42,12 +42,11 @@ class _FocusedBase(nn.Module):
         _check_reduction(reduction)
         self.variance = resolve_variance(variance)
         self.prior = resolve_prior(prior)
+        owner = type(self).__name__
         self.reduction = reduction
-        self.full = full
-        self.logit_penalty = real_parameter(
-            type(self).__name__, "logit_penalty", logit_penalty, at_least=0.0
-        )
-        self.validate_args = validate_args
+        self.full = bool_parameter(owner, "full", full)
+        self.logit_penalty = real_parameter(owner, "logit_penalty", logit_penalty, at_least=0.0)
+        self.validate_args = bool_parameter(owner, "validate_args", validate_args)
 
     def forward(
         self,
@@ -180,7 +179,7 @@ class MaskedL1(nn.Module):
         super().__init__()
         _check_reduction(reduction)
         self.reduction = reduction
-        self.validate_args = validate_args
+        self.validate_args = bool_parameter(type(self).__name__, "validate_args", validate_args)
 
     def forward(
         self,

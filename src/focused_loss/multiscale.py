@@ -3,14 +3,21 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence, Set
 from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ._checks import broadcastable, int_parameter, real_parameter, tensor_parameter, tensor_values
+from ._checks import (
+    bool_parameter,
+    broadcastable,
+    int_parameter,
+    real_parameter,
+    tensor_parameter,
+    tensor_values,
+)
 
 __all__ = ["MultiScaleLoss", "ScaleTerm", "downsample_target"]
 
@@ -97,6 +104,7 @@ def downsample_target(
     if len(size) != 2:
         raise ValueError(f"{owner}: size must be a pair of ints (h, w), got {size!r}")
     height, width = (int_parameter(owner, f"size[{i}]", n, at_least=1) for i, n in enumerate(size))
+    bool_parameter(owner, "divide_by_scale", divide_by_scale)
     return _downsample(target, mask, (height, width), divide_by_scale)
 
 
@@ -204,9 +212,12 @@ class MultiScaleLoss(nn.Module):
         ``mask`` broadcastable to ``target`` (bool, or finite non-negative weights).
 
     Raises:
-        TypeError: ``preds``, ``confidences`` or ``logits`` is not a sequence, a prediction not a
+        TypeError: ``loss`` is not callable, ``weights`` not an ordered collection of numbers
+            (a set or a dict is refused), ``divide_by_scale`` not a bool; ``preds``,
+            ``confidences`` or ``logits`` is not a sequence, a prediction not a
             floating-point tensor, or ``target`` or ``mask`` of a wrong dtype.
-        ValueError: a sequence's length differs from the number of weights, a prediction is not
+        ValueError: a weight is negative or not finite, a sequence's length differs from the
+            number of weights, a prediction is not
             :math:`(B, C, h, w)` with the target's :math:`B, C` and :math:`h, w \ge 1`, or the
             target or mask is refused as in
             :func:`~focused_loss.multiscale.downsample_target`.
@@ -227,9 +238,13 @@ class MultiScaleLoss(nn.Module):
         self, loss: LossFn, weights: Sequence[float], *, divide_by_scale: bool = False
     ) -> None:
         super().__init__()
+        if not callable(loss):
+            raise TypeError(
+                f"MultiScaleLoss: loss must be a loss module or function, got {loss!r}")
         self.loss = loss
         self._weights = self._check_weights(weights, None)
-        self.divide_by_scale = divide_by_scale
+        self.divide_by_scale = bool_parameter("MultiScaleLoss", "divide_by_scale",
+                                              divide_by_scale)
 
     @property
     def weights(self) -> tuple[float, ...]:
@@ -244,8 +259,9 @@ class MultiScaleLoss(nn.Module):
     def _check_weights(weights: Sequence[float], expected: int | None) -> tuple[float, ...]:
         if isinstance(weights, Tensor):
             weights = weights.tolist()
-        if isinstance(weights, (str, bytes)) or not isinstance(weights, Iterable):
-            # A string is a sequence too: "12" would silently become (1.0, 2.0).
+        if isinstance(weights, (str, bytes, Set, Mapping)) or not isinstance(weights, Iterable):
+            # A string is a sequence too: "12" would silently become (1.0, 2.0); a set has no
+            # order, and a dict would give its keys.
             raise TypeError(
                 f"MultiScaleLoss: weights must be one number per scale, got {weights!r}"
             )
@@ -308,11 +324,11 @@ class MultiScaleLoss(nn.Module):
 
     @staticmethod
     def combine(terms: Sequence[ScaleTerm], weights: Sequence[float]) -> Tensor:
-        """``sum_s weights[s] * terms[s].loss``, the scales in order (finest first)."""
-        if len(terms) != len(weights) or not terms:
-            raise ValueError(
-                f"MultiScaleLoss: {len(weights)} weights for {len(terms)} scale terms"
-            )
+        """``sum_s weights[s] * terms[s].loss``, the scales in order (finest first); the weights
+        are checked as the constructor's."""
+        if not terms:
+            raise ValueError("MultiScaleLoss.combine: no scale terms")
+        weights = MultiScaleLoss._check_weights(weights, len(terms))
         total = weights[0] * terms[0].loss
         for weight, term in zip(weights[1:], terms[1:], strict=True):
             total = total + weight * term.loss

@@ -193,7 +193,8 @@ class BetaPrior(Prior):
         beta: :math:`\beta > 0`.
 
     Raises:
-        ValueError: unless both parameters are positive and finite.
+        ValueError: unless both parameters are positive and finite, and small enough for the
+            log normaliser :math:`\log B(\alpha, \beta)` to be a finite float.
 
     Example:
         >>> import torch
@@ -205,6 +206,13 @@ class BetaPrior(Prior):
     def __init__(self, alpha: float = 2.0, beta: float = 1.0) -> None:
         self.alpha = real_parameter("BetaPrior", "alpha", alpha, above=0.0)
         self.beta = real_parameter("BetaPrior", "beta", beta, above=0.0)
+        try:
+            log_z = self.log_normalizer
+        except OverflowError:  # math.lgamma of a huge parameter
+            log_z = math.nan
+        if not math.isfinite(log_z):
+            raise ValueError(f"BetaPrior: alpha={self.alpha} and beta={self.beta} are too large "
+                             "for a finite log normaliser")
 
     @property
     def log_normalizer(self) -> float:

@@ -20,11 +20,14 @@ from focused_loss import (
     FocusedL2,
     LinearVariance,
     MaskedL1,
+    MultiScaleLoss,
     PowerPrior,
     UniformPrior,
     priors,
     variance,
 )
+from focused_loss.metrics import ause
+from focused_loss.multiscale import downsample_target
 
 LOSSES = {"l1": (FF.focused_l1_loss, FocusedL1, False), "l2": (FF.focused_l2_loss, FocusedL2, True)}
 PRIORS = [PowerPrior(1.0), PowerPrior(2.5), UniformPrior(), BetaPrior(2.0, 3.0), SquarePrior()]
@@ -384,12 +387,53 @@ def test_bad_inputs_raise_with_names_and_shapes():
         loss(pred, target, torch.sigmoid(logits), logits=logits)
     with pytest.raises(ValueError, match="neither"):
         loss(pred, target)
-    with pytest.raises(ValueError, match="mask must be bool"):
+    with pytest.raises(TypeError, match="mask must be a bool or floating-point tensor, got "
+                                        "torch.int64"):
         loss(pred, target, logits=logits, mask=torch.ones(2, 1, 4, 4, dtype=torch.int64))
+    with pytest.raises(TypeError, match="pred must be a floating-point tensor, got torch.int64"):
+        loss(pred.long(), target, logits=logits)
+    with pytest.raises(TypeError, match=r"target must be a real \(floating-point or integer\) "
+                                        "tensor, got torch.complex64"):
+        loss(pred, target.to(torch.complex64), logits=logits)
+    with pytest.raises(TypeError, match="logits must be a floating-point tensor, got torch.int64"):
+        loss(pred, target, logits=logits.long())
+    with pytest.raises(TypeError, match="target must be a tensor, got list"):
+        loss(pred, target.tolist(), logits=logits)
+    # An integer target is a number like any other (as for F.l1_loss).
+    torch.testing.assert_close(loss(pred, target.round().long(), logits=logits),
+                               loss(pred, target.round(), logits=logits))
     with pytest.raises(ValueError, match="reduction"):
         FocusedL1(reduction="avg")
     with pytest.raises(ValueError, match="reduction"):
         FF.focused_l2_loss(pred, target, logits=logits, reduction="avg")
+
+
+_T = torch.ones(1, 1, 4, 4)
+_FLAGS = {
+    "FocusedL1(full=)": lambda v: FocusedL1(full=v),
+    "FocusedL2(validate_args=)": lambda v: FocusedL2(validate_args=v),
+    "MaskedL1(validate_args=)": lambda v: MaskedL1(validate_args=v),
+    "focused_l1_loss(full=)": lambda v: FF.focused_l1_loss(_T, _T, logits=_T, full=v),
+    "focused_l2_loss(validate_args=)": lambda v: FF.focused_l2_loss(_T, _T, logits=_T,
+                                                                   validate_args=v),
+    "masked_l1_loss(validate_args=)": lambda v: FF.masked_l1_loss(_T, _T, validate_args=v),
+    "reduce_loss(weighted=)": lambda v: FF.reduce_loss(_T, _T > 0, weighted=v),
+    "MultiScaleLoss(divide_by_scale=)": lambda v: MultiScaleLoss(FocusedL1(), [1.0],
+                                                                 divide_by_scale=v),
+    "downsample_target(divide_by_scale=)": lambda v: downsample_target(_T, None, (2, 2),
+                                                                       divide_by_scale=v),
+    "ause(normalize=)": lambda v: ause(_T.flatten(), _T.flatten(), normalize=v),
+}
+
+
+@pytest.mark.parametrize("call", _FLAGS.values(), ids=_FLAGS.keys())
+@pytest.mark.parametrize("value", ["no", "False", 0, None])
+def test_flags_must_be_bools(call, value):
+    # By its truth value "no" would count as True and 0 or None as False, silently.
+    with pytest.raises(TypeError, match=f"must be True or False, got {value!r}"):
+        call(value)
+    call(True)
+    call(False)
 
 
 def test_values_that_would_be_silently_wrong_are_refused_by_default():
@@ -429,6 +473,8 @@ def test_parameter_errors():
         PowerPrior(-1.0)
     with pytest.raises(ValueError, match="alpha > 0"):
         BetaPrior(0.0, 1.0)
+    with pytest.raises(ValueError, match="too large for a finite log normaliser"):
+        BetaPrior(1e308, 1e308)  # math.lgamma overflows
 
 
 def test_registries_resolve_names():

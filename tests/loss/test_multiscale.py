@@ -138,8 +138,15 @@ def test_multiscale_is_weighted_sum_of_per_scale_losses(divide_by_scale, coarse_
     assert torch.equal(loss, ms.combine(terms, [1.0, 0.5]))
     # Other weights for the same terms, as a trainer with per-batch weights uses them.
     torch.testing.assert_close(ms.combine(terms, [0.0, 2.0]), torch.tensor(2 * coarse_l1))
-    with pytest.raises(ValueError, match="2 weights for 1 scale terms"):
+    # The weights are checked as the constructor's.
+    with pytest.raises(ValueError, match="weights must have 1 entries, got 2"):
         ms.combine(terms[:1], [1.0, 0.5])
+    with pytest.raises(ValueError, match=r"weights\[0\] >= 0, got weights\[0\]=-1.0"):
+        ms.combine(terms, [-1.0, 0.5])
+    with pytest.raises(ValueError, match=r"weights\[1\] must be finite"):
+        ms.combine(terms, torch.tensor([1.0, float("nan")]))
+    with pytest.raises(TypeError, match="one number per scale"):
+        ms.combine(terms, "ab")
 
 
 def test_multiscale_focused_loss_gradients_reach_every_scale():
@@ -265,3 +272,15 @@ def test_a_mask_may_broadcast_over_channels_and_batch():
     loss = MultiScaleLoss(MaskedL1(), [1.0, 1.0])(preds, target, mask=shared)
     want = MultiScaleLoss(MaskedL1(), [1.0, 1.0])(preds, target, mask=shared.expand_as(target))
     torch.testing.assert_close(loss, want)
+
+
+@pytest.mark.parametrize("weights", [{1.0, 0.5}, {1.0: "fine", 0.5: "coarse"}])
+def test_unordered_weights_are_refused(weights):
+    # A set has no order and a dict would give its keys: either would weigh scales by accident.
+    with pytest.raises(TypeError, match="one number per scale"):
+        MultiScaleLoss(FocusedL1(), weights=weights)
+
+
+def test_the_loss_must_be_callable():
+    with pytest.raises(TypeError, match="loss must be a loss module or function, got 'focused'"):
+        MultiScaleLoss("focused", weights=[1.0])

@@ -82,3 +82,22 @@ def test_d1_needs_both_the_absolute_and_the_relative_bound():
     # 4 > 3 and 4 > 2.5 | 4 < 5 | 2.9 < 3 | 3.5 > 3 and > 0.5 | 3 not > 3 | 5 not > 5 (|-100|)
     assert d1_outliers(error, target).tolist() == [True, False, False, True, False, False]
     assert d1_outliers(error, target, abs_threshold=1.0, rel_threshold=0.0).all()
+
+
+@pytest.mark.parametrize(
+    ("args", "kwargs", "error", "message"),
+    [
+        ((torch.ones(3), torch.ones(3)), {"abs_threshold": -1.0}, ValueError,
+         "abs_threshold >= 0"),
+        ((torch.ones(3), torch.ones(3)), {"rel_threshold": float("nan")}, ValueError,
+         "rel_threshold must be finite"),
+        ((torch.ones(3), torch.ones(1)), {}, ValueError, r"the same shape, got \(3,\) and \(1,\)"),
+        (([1.0], torch.ones(1)), {}, TypeError, "error must be a tensor"),
+        ((torch.ones(1), torch.ones(1, dtype=torch.long)), {}, TypeError,
+         "target must be a floating-point tensor"),
+    ],
+)
+def test_d1_refuses_bad_input(args, kwargs, error, message):
+    # A negative bound would mark every pixel, a NaN none, and (3,) against (1,) would broadcast.
+    with pytest.raises(error, match=f"d1_outliers.*{message}"):
+        d1_outliers(*args, **kwargs)

@@ -27,7 +27,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from focused_loss._checks import real_parameter, tensor_parameter
+from focused_loss._checks import bool_parameter, real_parameter, tensor_parameter
 from focused_loss.metrics._ranking import sorted_prefix_sums, split_at_densities
 
 Ties = Literal["average", "include", "sort"]
@@ -525,6 +525,7 @@ def ause(
         TypeError, ValueError: as in :func:`sparsification_curve`.
     """
     owner = "ause"
+    bool_parameter(owner, "normalize", normalize)
     conf, err, image, num_images = as_images(owner, confidence, error, mask, per_image=False)
     grid = _grid(owner, fractions, default_fractions(conf.device), name="fractions",
                  low_open=False)

@@ -59,10 +59,23 @@ def d1_outliers(
     Returns:
         A bool tensor of the same shape, True for outliers.
 
+    Raises:
+        TypeError: ``error`` or ``target`` is not a floating-point tensor, or a threshold not a
+            real number.
+        ValueError: their shapes differ, or a threshold is negative, NaN or infinite.
+
     Example:
         >>> d1_outliers(torch.tensor([4.0, 4.0]), torch.tensor([50.0, 100.0])).tolist()
         [True, False]
     """
+    owner = "d1_outliers"
+    tensor_parameter(owner, "error", error)
+    tensor_parameter(owner, "target", target)
+    if error.shape != target.shape:
+        raise ValueError(f"{owner}: error and target must have the same shape, got "
+                         f"{tuple(error.shape)} and {tuple(target.shape)}")
+    abs_threshold = real_parameter(owner, "abs_threshold", abs_threshold, at_least=0.0)
+    rel_threshold = real_parameter(owner, "rel_threshold", rel_threshold, at_least=0.0)
     return (error > abs_threshold) & (error > rel_threshold * target.abs())
 
 
