@@ -185,6 +185,16 @@ def _folder(text: str) -> Path:
     return path
 
 
+def _output_file(text: str) -> Path:
+    """An output file: not a folder, in a folder (or one that can be made). Checked while
+    parsing, so that a long run does not end on it."""
+    path = Path(text)
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text}: the output must be a file, but it is a folder")
+    _folder(str(path.parent))
+    return path
+
+
 # -- train -----------------------------------------------------------------------------------
 def _train(args: argparse.Namespace) -> int:
     from focused_stereo.training.config import config_to_yaml, load_config
@@ -234,6 +244,10 @@ def _evaluate(args: argparse.Namespace) -> int:
     from focused_stereo.training.distributed import init_distributed, shutdown_distributed
 
     models = _model_names(args.checkpoint, args.name)
+    if args.ensemble_fraction is not None and args.ensemble_with is None:
+        raise UserError("--ensemble-fraction applies to the ensemble: give --ensemble-with too")
+    fraction = {} if args.ensemble_fraction is None else {"ensemble_fraction":
+                                                          args.ensemble_fraction}
     _, cfg = load_model(next(iter(models.values())))
     dataset = build_test_set(args.dataset, Path(args.root) if args.root else None, cfg)
     if args.resolution is None:
@@ -246,8 +260,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     try:
         metrics = evaluate(
             models, dataset, dataset_name=args.dataset, resolution=resolution,
-            threshold=args.roc_threshold, ensemble_with=args.ensemble_with,
-            ensemble_fraction=args.ensemble_fraction, lrc=args.lrc, limit=args.limit,
+            threshold=args.roc_threshold, ensemble_with=args.ensemble_with, **fraction,
+            lrc=args.lrc, limit=args.limit,
             device=ctx.device, out_dir=Path(args.out), num_panels=args.panels,
             title=f"Evaluation on {args.dataset}", progress=_progress(args),
         )
@@ -427,9 +441,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ensemble-with", metavar="BASELINE_CKPT",
                    help="add the confidence-guided ensemble of each confidence model with this "
                         "baseline")
-    p.add_argument("--ensemble-fraction", type=_fraction, default=0.15, metavar="F",
-                   help="share of least-confident pixels per image the baseline replaces "
-                        "(default %(default)s, the paper's)")
+    p.add_argument("--ensemble-fraction", type=_fraction, metavar="F",
+                   help="with --ensemble-with: share of least-confident pixels per image the "
+                        "baseline replaces (default 0.15, the paper's)")
     p.add_argument("--lrc", action="store_true",
                    help="add each model with left-right-consistency confidence (classical "
                         "comparison; two extra passes per image)")
@@ -477,7 +491,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "fine-tune from it the baseline and the focused loss with gamma = 0 and "
                     "gamma = 1 (as the paper fine-tunes DispFullNet), evaluate the three on "
                     "held-out scenes and write report.md (table, ROC plot, panels) and "
-                    "metrics.json. About 12-16 minutes on 2 cores; --quick under 2.")
+                    "metrics.json. About 11-20 minutes on 2 cores; --quick under 2.")
     p.add_argument("--out", type=_folder, default="runs/demo", metavar="DIR",
                    help="output folder (default %(default)s)")
     p.add_argument("--quick", action="store_true",
@@ -529,7 +543,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="gamma of the focused models (repeatable; default 0 0.5 1 2)")
     p.add_argument("--out", type=_folder, default="runs/study", metavar="DIR",
                    help="run folders (default %(default)s)")
-    p.add_argument("--json", metavar="FILE", help="the study's JSON (default OUT/study.json)")
+    p.add_argument("--json", type=_output_file, metavar="FILE",
+                   help="the study's JSON (default OUT/study.json)")
     p.add_argument("--iterations", type=_positive_int, metavar="N",
                    help="fine-tuning steps instead of the budget's (smoke tests)")
     p.add_argument("--pretrain-iterations", type=_positive_int, metavar="N",

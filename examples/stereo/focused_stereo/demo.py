@@ -43,7 +43,7 @@ def run_demo(
 
     Args:
         out_dir: output folder; training runs go to ``out_dir/runs/<budget>/``.
-        quick: the small budget (under 2 minutes on 2 cores) instead of the default (about 12).
+        quick: the small budget (under 2 minutes on 2 cores) instead of the default (11-20).
         iterations: steps of the pretraining and of each fine-tuning instead of the budget's
             (small values give a smoke test of the pipeline, not a meaningful comparison).
         test_images: held-out scenes to evaluate instead of the budget's.

@@ -109,6 +109,26 @@ def test_output_folder_that_is_a_file(tmp_path, capsys):
         assert f"argument {option}: {file}: the output must be a folder" in line
 
 
+def test_study_json_that_is_a_folder_is_refused_before_the_study(tmp_path, capsys):
+    # Checked while parsing: the study would otherwise fail on it after hours of training.
+    line = _error_line(capsys, "study", ["study", "--json", str(tmp_path), "--out",
+                                         str(tmp_path / "study")])
+    assert f"argument --json: {tmp_path}: the output must be a file, but it is a folder" in line
+    assert not (tmp_path / "study").exists()
+
+
+def test_ensemble_options_that_would_be_ignored_are_refused(run, tmp_path, capsys):
+    checkpoint = str(run / "checkpoints" / "last.pt")
+    evaluate = ["evaluate", "--checkpoint", checkpoint, "--dataset", "flying-shapes",
+                "--limit", "1", "--out", str(tmp_path / "eval")]
+    line = _error_line(capsys, "evaluate", [*evaluate, "--ensemble-fraction", "0.3"])
+    assert "--ensemble-fraction applies to the ensemble: give --ensemble-with too" in line
+    # The model is its own baseline: no other model to ensemble with, so no ensemble row.
+    line = _error_line(capsys, "evaluate", [*evaluate, "--ensemble-with", checkpoint])
+    assert f"ensemble baseline {checkpoint}: no model with confidence heads besides it" in line
+    assert not (tmp_path / "eval").exists()
+
+
 # -- devices ---------------------------------------------------------------------------------
 def test_unknown_device_and_cuda_without_a_gpu(run, tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)

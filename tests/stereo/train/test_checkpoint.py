@@ -68,16 +68,22 @@ def test_missing_checkpoint(tmp_path):
     assert _one_line(info.value) == f"{tmp_path / 'absent.pt'}: checkpoint not found"
 
 
-@pytest.mark.parametrize("damage", ["garbage", "truncated"])
+@pytest.mark.parametrize("damage", ["garbage", "truncated", "pickled code"])
 def test_corrupt_checkpoint(straight_run, tmp_path, damage):
     _, result = straight_run
     path = tmp_path / "bad.pt"
     data = result.checkpoint.read_bytes()
-    path.write_bytes(b"not a checkpoint at all" if damage == "garbage" else data[: len(data) // 2])
+    if damage == "pickled code":
+        torch.save({"model": pytest.raises}, path)  # a function: refused by weights_only
+    else:
+        path.write_bytes(b"not a checkpoint at all" if damage == "garbage"
+                         else data[: len(data) // 2])
     with pytest.raises(CheckpointError) as info:
         load_model(path)
     message = _one_line(info.value)
     assert message.startswith(f"{path}: not a readable checkpoint")
+    # Not torch's advice to load it with weights_only=False, which would run the file's code.
+    assert "False" not in message
 
 
 @pytest.mark.parametrize("where", [0.03, 0.1, 0.5, 0.9])
@@ -167,6 +173,19 @@ def test_weights_for_another_model_configuration(straight_run, tmp_path):
         load_model(path)
     assert "made for another model configuration" in _one_line(info.value)
     assert str(path) in str(info.value)
+
+
+def test_non_finite_weights_are_refused_by_name(straight_run, tmp_path):
+    # Such a model predicts NaN: evaluate failed deep in its metrics, predict wrote NaN files.
+    _, result = straight_run
+    state = _editable(result.checkpoint)
+    name = next(k for k, v in state["model"].items() if v.is_floating_point())
+    state["model"][name] = torch.full_like(state["model"][name], float("nan"))
+    path = tmp_path / "nan.pt"
+    atomic_save(state, path)
+    with pytest.raises(CheckpointError) as info:
+        load_model(path)
+    assert _one_line(info.value) == f"{path}: the weights are not finite ({name})"
 
 
 def test_expected_configuration_is_checked(straight_run, tiny_config):

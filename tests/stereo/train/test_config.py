@@ -79,6 +79,10 @@ def test_overrides_are_coerced_to_the_field_types():
         ("loss.a=3", "config key loss.k, loss.a: LinearVariance needs a > k"),
         ("loss.k=0", "config key loss.k, loss.a: LinearVariance needs k > 0"),
         ("loss.gamma=.inf", "config key loss.gamma: PowerPrior: gamma must be finite"),
+        ("model.width=.inf", "config key 'model.width' must be finite, got inf"),
+        ("optim.weight_decay=.nan", "config key 'optim.weight_decay' must be finite, got nan"),
+        ("optim.betas=[0.9, .inf]", "config key 'optim.betas' must be finite"),
+        ("loss.weight_schedule=[[0, [1.0, .inf]]]", "'loss.weight_schedule' must be finite"),
         ("loss.logit_penalty=-1", "config key loss.logit_penalty: FocusedL1 needs logit_penalty"),
         ("train.device=tpu", "config key 'train.device' must be"),
         ("train.device=cuda:x", "config key 'train.device' must be"),
@@ -117,6 +121,15 @@ def test_yaml_file_with_unknown_key_names_file_and_key(tmp_path):
     with pytest.raises(ConfigError) as info:
         load_config(path)
     assert str(path) in str(info.value) and "'model.widht'" in str(info.value)
+    assert "valid keys in model: " in str(info.value)
+
+
+def test_a_section_that_is_not_a_mapping_is_named(tmp_path):
+    path = tmp_path / "bad.yaml"
+    path.write_text("model: 3\n")
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert "'model' must be a mapping of keys to values, got 3" in str(info.value)
 
 
 def test_missing_yaml_file(tmp_path):

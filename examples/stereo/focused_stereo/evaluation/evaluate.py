@@ -214,7 +214,8 @@ def evaluate(
         ``None`` for rows without confidence.
 
     Raises:
-        ConfigError: no model, or an argument out of its range (before any evaluation).
+        ConfigError: no model, an argument out of its range, or an ensemble baseline without
+            a confidence model besides it (before any evaluation).
         CheckpointError: a missing, corrupt or mismatched checkpoint (before any evaluation).
         DatasetError: a test pair that cannot be read (nothing in ``out_dir`` is replaced).
     """
@@ -235,6 +236,10 @@ def evaluate(
     if baseline is not None and baseline not in loaded:
         loaded.append(baseline)
     rows = _make_rows(loaded, baseline, threshold=threshold, lrc=lrc, device=device)
+    if baseline is not None and not any(model is not baseline and model.has_confidence
+                                        for model in loaded):
+        raise ConfigError(f"ensemble baseline {ensemble_with}: no model with confidence heads "
+                          "besides it to form an ensemble with")
 
     count = len(dataset) if limit is None else min(limit, len(dataset))
     if count == 0:

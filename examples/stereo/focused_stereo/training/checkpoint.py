@@ -238,7 +238,14 @@ def _load(source: Path | io.BytesIO, path: Path, map_location: Any) -> Any:
     try:
         return torch.load(source, map_location=map_location, weights_only=True)
     except Exception as error:  # torch raises many types for damaged files; all mean "unreadable"
-        reason = str(error).splitlines()[0] if str(error) else type(error).__name__
+        text = str(error)
+        reason = text.splitlines()[0] if text else type(error).__name__
+        marker = "WeightsUnpickler error:"
+        if marker in text:
+            # Only the cause: torch's first line advises weights_only=False, which would run
+            # whatever code the file holds.
+            cause = text.split(marker, 1)[1].strip().splitlines()
+            reason = "torch.load(weights_only=True) refused it" + (f": {cause[0]}" if cause else "")
         raise CheckpointError(f"{path}: not a readable checkpoint ({reason[:200]})") from None
 
 
@@ -335,7 +342,8 @@ def load_state_into(
     *,
     allow_missing_confidence: bool = False,
 ) -> list[str]:
-    """Load weights, raising CheckpointError when they were made for another architecture.
+    """Load weights, raising CheckpointError when they were made for another architecture or
+    are not finite.
 
     With ``allow_missing_confidence`` a checkpoint without confidence heads (a baseline) may
     initialise a model with them; the heads keep their initialisation. Returns the keys left out.
@@ -364,6 +372,13 @@ def load_state_into(
         raise CheckpointError(
             f"{path}: weights were made for another model configuration ({'; '.join(details)})"
         )
+    # A model with NaN or infinite weights predicts NaN everywhere: refused here, by name, rather
+    # than by the metrics deep inside an evaluation (or not at all in a prediction's files).
+    broken = [k for k, v in state_dict.items()
+              if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if broken:
+        more = f" and {len(broken) - 1} more" if len(broken) > 1 else ""
+        raise CheckpointError(f"{path}: the weights are not finite ({broken[0]}{more})")
     model.load_state_dict(state_dict, strict=not tolerated)
     return tolerated
 
@@ -381,7 +396,7 @@ def load_model(
 
     Raises:
         CheckpointError: missing or corrupt file, weights that do not fit the configuration
-            stored with them, or a configuration other than ``expected``.
+            stored with them or are not finite, or a configuration other than ``expected``.
     """
     # build imports the model and the datasets; only loading a model needs them.
     from focused_stereo.training.build import build_model, uses_confidence

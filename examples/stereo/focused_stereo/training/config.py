@@ -362,7 +362,7 @@ def _with_added_keys(data: dict[str, Any]) -> dict[str, Any]:
 
 def _from_mapping(cls: type, data: Any, prefix: str) -> Any:
     """Build dataclass ``cls`` from a mapping, strictly: unknown keys raise ConfigError."""
-    where = prefix or "the config"
+    where = prefix.removesuffix(".") or "the config"
     if data is None:
         data = {}
     if not isinstance(data, dict):
@@ -552,7 +552,18 @@ def _check_loss_parts(loss: LossConfig) -> None:
             raise ConfigError(f"config key {keys}: {error}") from None
 
 
+def _finite(value: Any) -> bool:
+    """No infinite or NaN number in ``value`` (a number, or lists and tuples of them)."""
+    if isinstance(value, (list, tuple)):
+        return all(map(_finite, value))
+    return not isinstance(value, float) or math.isfinite(value)
+
+
 def _check(condition: bool, key: str, requirement: str, value: Any) -> None:
+    """Refuse ``value`` unless ``condition`` holds, and any infinite or NaN number in it: every
+    number of a config is finite, and ``inf > 0`` would pass most range tests."""
+    if not _finite(value):
+        raise ConfigError(f"config key '{key}' must be finite, got {value!r}")
     if not condition:
         raise ConfigError(f"config key '{key}' must be {requirement}, got {value!r}")
 
@@ -607,23 +618,23 @@ def _validate(cfg: TrainConfig) -> None:
             schedule,
         )
         _check(
-            all(math.isfinite(w) and w >= 0 for w in weights) and sum(weights) > 0,
+            all(w >= 0 for w in weights) and sum(weights) > 0,
             f"loss.weight_schedule (step {step})",
             "finite, >= 0 and not all 0",
             weights,
         )
-    _check(math.isfinite(optim.lr) and optim.lr > 0, "optim.lr", "finite and > 0", optim.lr)
+    _check(optim.lr > 0, "optim.lr", "finite and > 0", optim.lr)
     _check(all(0 <= b < 1 for b in optim.betas), "optim.betas", "in [0, 1)", optim.betas)
     _check(optim.weight_decay >= 0, "optim.weight_decay", ">= 0", optim.weight_decay)
     _check(
         optim.clip_grad_norm is None
-        or (math.isfinite(optim.clip_grad_norm) and optim.clip_grad_norm > 0),
+        or optim.clip_grad_norm > 0,
         "optim.clip_grad_norm",
         "finite and > 0, or null",
         optim.clip_grad_norm,
     )
     _check(
-        math.isfinite(optim.lr_decay) and optim.lr_decay > 0,
+        optim.lr_decay > 0,
         "optim.lr_decay",
         "finite and > 0",
         optim.lr_decay,
