@@ -128,6 +128,22 @@ def test_closed_form_kernel_matches_generic_kernel(name, gamma, reduction):
         torch.testing.assert_close(a, b)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_logit_gradient_keeps_its_relative_accuracy_where_the_sigmoid_saturates(dtype):
+    # d loss / d l = (1 - c) (k c (H - 1) / b - gamma) falls like exp(-l); without the ridge
+    # nothing hides an error in 1 - c there (a cap of exp's argument at 20 gave 3e-8 for all).
+    logits = torch.tensor([5.0, 25.0, 40.0, 60.0, 80.0], dtype=dtype, requires_grad=True)
+    error = torch.full_like(logits, 5.0)
+    loss = FF.focused_l1_loss(torch.zeros_like(logits), error, logits=logits, reduction="sum",
+                              logit_penalty=0.0)
+    (grad,) = torch.autograd.grad(loss, logits)
+    l64 = logits.detach().double()
+    c, q = torch.sigmoid(l64), torch.sigmoid(-l64)
+    b = 1.0 + 4.0 * q  # a - k c with k = 4, a = 5
+    exact = q * (4.0 * c * (5.0 / b - 1.0) / b - 1.0)
+    torch.testing.assert_close(grad.double(), exact, rtol=1e-5, atol=0.0)
+
+
 def test_chunked_path_matches_reference_across_chunk_boundaries():
     # More elements than one CPU chunk, and not a multiple of it.
     shape = (1, 1, 613, 701)
@@ -465,6 +481,8 @@ def test_reduce_loss_refuses_a_weight_that_broadcasts_the_loss_up():
 def test_parameter_errors():
     with pytest.raises(ValueError, match="a > k"):
         LinearVariance(k=4.0, a=4.0)
+    with pytest.raises(ValueError, match=r"a > k .*\(also in float32\)"):
+        LinearVariance(k=4.0, a=4.0000001)  # a - k rounds to 0 in float32: b(1) = 0
     with pytest.raises(ValueError, match="k > 0"):
         LinearVariance(k=0.0, a=1.0)
     with pytest.raises(ValueError, match="b_min < b_max"):

@@ -163,3 +163,10 @@ def test_a_subclass_of_the_paper_prior_gets_the_search():
     at_star = e / vmap(c_star) + vmap.log_b(c_star) + prior.neg_log_prob(c_star)
     assert torch.all(at_star <= exact.min(dim=1).values + 1e-9)
     assert torch.all(c_star < 0.01)  # the parent's closed form gives 1 for the small errors
+
+
+@pytest.mark.parametrize("penalty", [0.0, 0.003])
+def test_a_negative_error_counts_as_its_magnitude(penalty):
+    e = torch.tensor([0.5, 2.0, 7.0])
+    torch.testing.assert_close(optimal_confidence(-e, logit_penalty=penalty),
+                               optimal_confidence(e, logit_penalty=penalty))

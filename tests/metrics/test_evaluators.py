@@ -157,6 +157,15 @@ def test_binned_curve_is_the_exact_curve_of_quantised_confidence_within_its_boun
             assert float((binned - exact).abs().max()) > 1e-4
 
 
+def test_bins_are_equal_logit_intervals_floored():
+    # num_bins bins of width 2 * 17 / num_bins over logits [-17, 17]: bin j holds
+    # [-17 + j w, -17 + (j + 1) w), so with 34 bins one unit of logit each.
+    ev = ConfidenceEvaluator(num_bins=34)
+    logits = torch.tensor([-30.0, -16.5, -0.4, 0.0, 0.4, 0.6, 1.5, 16.9, 30.0])
+    assert ev.bin_index(torch.sigmoid(logits)).tolist() == [0, 0, 16, 17, 17, 17, 18, 33, 33]
+    assert ConfidenceEvaluator(num_bins=2).bin_index(torch.tensor([0.25, 0.75])).tolist() == [0, 1]
+
+
 def test_binning_bound_is_attained():
     # One bin holding every pixel; the same histogram arises when the wrong pixels are the most
     # or the least confident, and the bound is the larger of the two deviations.
