@@ -324,11 +324,24 @@ class MultiScaleLoss(nn.Module):
 
     @staticmethod
     def combine(terms: Sequence[ScaleTerm], weights: Sequence[float]) -> Tensor:
-        """``sum_s weights[s] * terms[s].loss``, the scales in order (finest first); the weights
-        are checked as the constructor's."""
+        """``sum_s weights[s] * terms[s].loss``, the scales in order (finest first).
+
+        Numbers are checked as the constructor's weights. A tensor of weights stays one, so that
+        weights computed on the device cost no synchronisation and learned ones keep their
+        gradient; its values are checked as a mask's (at once on the CPU, an asynchronous
+        device-side assert elsewhere)."""
+        owner = "MultiScaleLoss.combine"
         if not terms:
-            raise ValueError("MultiScaleLoss.combine: no scale terms")
-        weights = MultiScaleLoss._check_weights(weights, len(terms))
+            raise ValueError(f"{owner}: no scale terms")
+        if isinstance(weights, Tensor):
+            tensor_parameter(owner, "weights", weights)
+            if weights.shape != (len(terms),):
+                raise ValueError(f"{owner}: weights of shape {tuple(weights.shape)} for "
+                                 f"{len(terms)} scale terms")
+            ok = (torch.isfinite(weights) & (weights >= 0)).all()
+            tensor_values(owner, "weights", ok, "must be finite and >= 0")
+        else:
+            weights = MultiScaleLoss._check_weights(weights, len(terms))
         total = weights[0] * terms[0].loss
         for weight, term in zip(weights[1:], terms[1:], strict=True):
             total = total + weight * term.loss

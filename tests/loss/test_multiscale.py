@@ -144,7 +144,15 @@ def test_multiscale_is_weighted_sum_of_per_scale_losses(divide_by_scale, coarse_
     with pytest.raises(ValueError, match=r"weights\[0\] >= 0, got weights\[0\]=-1.0"):
         ms.combine(terms, [-1.0, 0.5])
     with pytest.raises(ValueError, match=r"weights\[1\] must be finite"):
+        ms.combine(terms, [1.0, float("nan")])
+    with pytest.raises(ValueError, match="weights must be finite and >= 0"):
         ms.combine(terms, torch.tensor([1.0, float("nan")]))
+    with pytest.raises(ValueError, match=r"weights of shape \(3,\) for 2 scale terms"):
+        ms.combine(terms, torch.ones(3))
+    # Tensor weights stay tensors: learned ones get their gradient, d loss / d w_s = term s.
+    learned = torch.tensor([1.0, 0.5], requires_grad=True)
+    (grad,) = torch.autograd.grad(ms.combine(terms, learned), learned)
+    torch.testing.assert_close(grad, torch.stack([terms[0].loss, terms[1].loss]).detach())
     with pytest.raises(TypeError, match="one number per scale"):
         ms.combine(terms, "ab")
 
