@@ -129,3 +129,19 @@ def test_a_process_outside_torchrun_runs_alone(monkeypatch):
         monkeypatch.delenv(name, raising=False)
     ctx = init_distributed("cpu")
     assert not ctx.distributed and not ctx.owns_group and not torch.distributed.is_initialized()
+
+
+def test_a_group_the_caller_started_gives_its_own_rank_and_size(monkeypatch):
+    # The environment says otherwise: the group that runs is what the collectives reach.
+    monkeypatch.setenv("RANK", "2")
+    monkeypatch.setenv("WORLD_SIZE", "3")
+    store = torch.distributed.HashStore()
+    torch.distributed.init_process_group("gloo", store=store, rank=0, world_size=1)
+    try:
+        ctx = init_distributed("cpu")
+        assert ctx.distributed and not ctx.owns_group
+        assert (ctx.rank, ctx.world_size) == (0, 1)
+        shutdown_distributed(ctx)  # not its group: left running
+        assert torch.distributed.is_initialized()
+    finally:
+        torch.distributed.destroy_process_group()

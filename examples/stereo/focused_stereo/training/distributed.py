@@ -112,12 +112,15 @@ def init_distributed(device: str, *, what: str = "device") -> DistContext:
             rank=rank,
             world_size=world_size,
         )
+    distributed = dist.is_initialized()
+    if distributed:  # the group's own rank and size, also for a group the caller started
+        rank, world_size = dist.get_rank(), dist.get_world_size()
     return DistContext(
         rank=rank,
         world_size=world_size,
         local_rank=local_rank,
         device=resolved,
-        distributed=dist.is_initialized(),
+        distributed=distributed,
         owns_group=owns_group,
     )
 
