@@ -46,6 +46,22 @@ def test_random_crop_same_window_everywhere_and_deterministic():
     assert len(offsets) > 10  # the window moves, covering many of the 4 * 6 positions
 
 
+def test_random_crop_takes_every_map_from_the_same_moved_window():
+    sample = make_sample()
+    crop = T.RandomCrop((5, 7))
+    offsets = set()
+    for seed in range(8):
+        out = crop(sample, generator=torch.Generator().manual_seed(seed))
+        top, left = divmod(int(out.meta["index"][0, 0, 0]), 12)
+        offsets.add((top, left))
+        rows, cols = slice(top, top + 5), slice(left, left + 7)
+        assert torch.equal(out.left, sample.left[:, rows, cols])
+        assert torch.equal(out.right, sample.right[:, rows, cols])
+        assert torch.equal(out.disparity, sample.disparity[:, rows, cols])
+        assert torch.equal(out.valid, sample.valid[:, rows, cols])
+    assert offsets - {(0, 0)}  # at least one window away from the top-left corner
+
+
 def test_random_crop_marks_matches_that_leave_the_cropped_view_on_flying_shapes():
     sample = FlyingShapes(size=(32, 64), max_disparity=16.0, length=1)[0]
     full_match = torch.arange(64) - sample.disparity

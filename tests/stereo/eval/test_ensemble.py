@@ -2,7 +2,11 @@
 
 import pytest
 import torch
+from focused_stereo.data.datasets import StereoSample
 from focused_stereo.evaluation.ensemble import confidence_guided_ensemble, least_confident_mask
+from focused_stereo.evaluation.evaluate import evaluate
+
+from focused_loss.metrics import RegressionEvaluator
 
 
 @pytest.mark.parametrize("fraction, expected", [(0.15, 15), (0.0, 0), (1.0, 100), (0.155, 16)])
@@ -44,3 +48,27 @@ def test_bad_arguments():
     with pytest.raises(ValueError, match="one shape"):
         confidence_guided_ensemble(torch.zeros(1, 1, 2, 2), torch.zeros(1, 1, 2, 3),
                                    torch.zeros(1, 1, 2, 2))
+
+
+def test_evaluated_ensemble_takes_the_baselines_disparity_at_the_least_confident_pixels(
+        stub_checkpoints):
+    gen = torch.Generator().manual_seed(0)
+    target = torch.rand(1, 1, 6, 8, generator=gen) * 20 + 5
+    own = target + torch.randn(1, 1, 6, 8, generator=gen) * 3  # the confident model: poor
+    confidence = torch.rand(1, 1, 6, 8, generator=gen)
+    fallback = target + 0.1  # the baseline: nearly right everywhere
+    stub_checkpoints({"focused.pt": (own, confidence), "baseline.pt": (fallback, None)})
+    image = torch.zeros(3, 6, 8)
+    dataset = [StereoSample(image, image, target[0], torch.ones(1, 6, 8, dtype=torch.bool),
+                            {"name": "s"})]
+    metrics = evaluate({"g0": "focused.pt"}, dataset, ensemble_with="baseline.pt",
+                       ensemble_fraction=0.25, device="cpu", progress=False)["models"]
+    expected = RegressionEvaluator()
+    expected.update(confidence_guided_ensemble(own, confidence, fallback, fraction=0.25), target,
+                    torch.ones_like(target, dtype=torch.bool))
+    expected = expected.compute()
+    entry = metrics["g0 + ensemble"]
+    for key in ("epe", "bad1", "bad3", "bad5", "d1_all"):
+        assert entry[key] == pytest.approx(expected[key])
+    # a quarter of the pixels come from the baseline: better than the model, worse than the baseline
+    assert metrics["baseline"]["epe"] < entry["epe"] < metrics["g0"]["epe"]

@@ -1,9 +1,12 @@
 """Evaluation's disparity metrics come from the core's RegressionEvaluator: the metrics.json
-layout ("pooled" entries, "per_image"), KITTI's obj_map as the D1 foreground, one key scheme."""
+layout ("pooled" entries, "per_image"), KITTI's obj_map as the D1 foreground, one key scheme;
+the disjoint region masks, and the confidence metrics' top-5 % error rate and ROC threshold."""
 
 import pytest
 import torch
-from focused_stereo.evaluation.evaluate import _metrics, _Row, _update
+from focused_stereo.data.datasets import StereoSample
+from focused_stereo.data.flying_shapes import FlyingShapes
+from focused_stereo.evaluation.evaluate import _metrics, _region_masks, _Row, _update, evaluate
 from focused_stereo.evaluation.report import _COLUMNS, _KITTI_COLUMNS
 
 from focused_loss.metrics import RegressionEvaluator, bad_key, regression_metrics
@@ -67,3 +70,53 @@ def test_one_key_scheme_in_core_and_stereo_outputs():
     for key in stereo_keys:  # the same numbers under the same names
         assert entry[key] == core.compute()[key]
         assert entry["per_image"][key] == core.compute()[f"{key}_per_image"]
+
+
+def test_region_masks_split_the_valid_pixels_into_disjoint_kinds():
+    data = FlyingShapes(size=(32, 64), max_disparity=8.0, length=3)
+    sample = next(s for s in data if (s.meta["occluded"] & s.meta["textureless"] & s.valid).any())
+    valid = sample.valid[None]
+    masks = _region_masks(sample.meta, valid)
+    for i, a in enumerate(masks):
+        for b in masks[i + 1:]:
+            assert not (a & b).any()  # an occluded textureless pixel counts as occluded only
+    assert sum(int(m.sum()) for m in masks) == int(valid.sum())
+    assert torch.equal(masks[1], sample.meta["textureless"][None] & valid & ~masks[0])
+
+
+def _stub_evaluation(stub_checkpoints, target, disparity, confidence, **kwargs):
+    """evaluate() of one image and one confidence model that predicts ``disparity``."""
+    stub_checkpoints({"m.pt": (disparity, confidence)})
+    valid = torch.ones_like(target[0], dtype=torch.bool)
+    image = torch.zeros(3, *target.shape[-2:])
+    dataset = [StereoSample(image, image, target[0], valid, {"name": "s"})]
+    return evaluate({"m": "m.pt"}, dataset, device="cpu", progress=False, **kwargs)["models"]["m"]
+
+
+def _errors_and_confidence():
+    # 80 pixels in falling confidence, errors of 0.5 px (right), 2 px (wrong at theta = 1) and
+    # 4 px (wrong at theta = 1 and 3): 44 wrong at theta = 1, 20 at theta = 3
+    confidence = torch.linspace(1.0, 0.01, 80).reshape(1, 1, 8, 10)
+    error = torch.tensor([0.5] * 4 + [2.0] * 4 + [0.5] * 32 + [2.0] * 20 + [4.0] * 20)
+    target = torch.full((1, 1, 8, 10), 20.0)
+    return target, target + error.reshape(1, 1, 8, 10), confidence
+
+
+def test_top5_error_rate_is_the_roc_at_density_five_percent(stub_checkpoints):
+    target, disparity, confidence = _errors_and_confidence()
+    entry = _stub_evaluation(stub_checkpoints, target, disparity, confidence)
+    curve = {round(density, 6): rate
+             for density, rate in zip(entry["roc"]["densities"], entry["roc"]["error_rate"],
+                                      strict=True)}
+    assert curve[0.05] == 0.0 and curve[0.1] == 0.5  # the 4 most confident pixels are right
+    assert entry["top5_error_rate"] == curve[0.05]
+
+
+@pytest.mark.parametrize("threshold, bad", [(None, "bad1"), (3.0, "bad3")])
+def test_roc_threshold_decides_which_pixels_are_wrong(stub_checkpoints, threshold, bad):
+    target, disparity, confidence = _errors_and_confidence()
+    extra = {} if threshold is None else {"threshold": threshold}
+    entry = _stub_evaluation(stub_checkpoints, target, disparity, confidence, **extra)
+    assert entry["bad1"] == pytest.approx(44 / 80) and entry["bad3"] == pytest.approx(20 / 80)
+    assert entry["error_rate"] == pytest.approx(entry[bad])
+    assert entry["roc"]["error_rate"][-1] == pytest.approx(entry[bad])  # density 1

@@ -109,6 +109,46 @@ def test_summary_intervals_and_verdicts_by_hand():
     assert worse["verdicts"]["gamma0_best_confidence"]["verdict"] == "does not hold"
 
 
+def _fair_epe_summary():
+    # differences focused - baseline of [-0.3, 0.1, -0.05]: mean -0.0833 (median -0.05), and a
+    # 95 % interval that holds 0 on both sides
+    return summarize(_runs([2.0, 2.2, 2.1], [2.3, 2.1, 2.15], [2.0, 2.2, 2.1],
+                           {0.0: [0.7, 0.72, 0.71]}))
+
+
+def test_the_centre_of_a_paired_interval_is_the_mean_difference():
+    fair = _fair_epe_summary()["differences"]["fair"]["focused γ=0"]["epe"]
+    assert fair["mean"] == pytest.approx(-0.25 / 3)
+    assert sum(fair["ci95"]) / 2 == pytest.approx(-0.25 / 3)
+
+
+def test_an_interval_around_zero_is_undecided():
+    summary = _fair_epe_summary()
+    low, high = summary["differences"]["fair"]["focused γ=0"]["epe"]["ci95"]
+    assert low < 0 < high
+    assert summary["verdicts"]["focused_improves_epe"]["fair"]["focused γ=0"] == "undecided"
+
+
+def test_an_ensemble_between_its_members_does_not_beat_both():
+    runs = _runs([2.0, 2.2, 2.1], [2.1, 2.31, 2.19], [2.0, 2.2, 2.1], {0.0: [0.7, 0.72, 0.71]})
+    middle = next(r for r in runs if r["model"] == "focused" and r["seed"] == 1)
+    middle["ensemble_epe"] = 2.25  # worse than the focused model (2.2), better than the baseline
+    verdict = summarize(runs)["verdicts"]["ensemble_beats_both_members"]
+    assert [case["beats_both"] for case in verdict["cases"]] == [True, False, True]
+    assert (verdict["verdict"], verdict["wins"], verdict["of"]) == ("does not hold", 2, 3)
+
+
+def test_ratio_at_least_lrc_compares_the_models_ratio_with_the_lrc_ratio():
+    runs = _runs([2.0, 2.2, 2.1], [2.1, 2.31, 2.19], [2.0, 2.2, 2.1], {0.0: [0.7, 0.72, 0.71]})
+    ranks = summarize(runs)["verdicts"]["confidence_ranks_errors"]["focused γ=0"]
+    assert ranks["ratio_at_least_lrc"] is True  # ratios 0.7-0.72 >= LRC's 0.5
+    for run in runs:
+        if run["model"] == "focused":
+            run["lrc_ratio"] = 0.71  # above the model's ratio for seed 0
+    ranks = summarize(runs)["verdicts"]["confidence_ranks_errors"]["focused γ=0"]
+    assert ranks["ratio_at_least_lrc"] is False
+
+
 @pytest.mark.parametrize(("df", "exact"), [(11, 2.200985), (12, 2.178813), (15, 2.131450),
                                            (20, 2.085963), (30, 2.042272), (1000, 1.962339)])
 def test_t_quantile(df, exact):

@@ -3,10 +3,13 @@
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
+import numpy as np
 import pytest
 import torch
+from focused_stereo.data.io import write_kitti_disparity
 from focused_stereo.training.config import TrainConfig, load_config
 from focused_stereo.training.train import TrainResult, train
+from PIL import Image
 
 TINY = (
     "data.size=[64, 64]",
@@ -57,6 +60,30 @@ def make_tiny_config(*overrides: str) -> TrainConfig:
 def tiny_config() -> Callable[..., TrainConfig]:
     """``tiny_config("loss.gamma=0.0", ...)``: the cpu-small preset shrunk, plus overrides."""
     return make_tiny_config
+
+
+def write_sparse_kitti(root, count: int, size=(64, 64)) -> None:
+    """Random pairs in the KITTI 2015 layout; pair i keeps a larger share of valid pixels than
+    pair i - 1 (10 % to 90 %)."""
+    rng = np.random.default_rng(0)
+    training = root / "training"
+    for folder in ("image_2", "image_3", "disp_occ_0"):
+        (training / folder).mkdir(parents=True)
+    for i in range(count):
+        name = f"{i:06d}_10.png"
+        for folder in ("image_2", "image_3"):
+            pixels = rng.integers(0, 256, (*size, 3), dtype=np.uint8)
+            Image.fromarray(pixels).save(training / folder / name)
+        disparity = torch.from_numpy(rng.uniform(1.0, 8.0, size).astype(np.float32))
+        valid = torch.from_numpy(rng.random(size) < 0.1 + 0.8 * i / count)
+        write_kitti_disparity(training / "disp_occ_0" / name, disparity, valid)
+
+
+@pytest.fixture
+def sparse_kitti() -> Callable[..., None]:
+    """``sparse_kitti(root, count)``: :func:`write_sparse_kitti`, sparse ground truth whose
+    density differs from pair to pair."""
+    return write_sparse_kitti
 
 
 @pytest.fixture(scope="session")

@@ -16,9 +16,7 @@ import socket
 import subprocess
 import sys
 
-import numpy as np
 import torch
-from focused_stereo.data.io import write_kitti_disparity
 from focused_stereo.training.checkpoint import read_checkpoint
 from focused_stereo.training.config import save_config
 from focused_stereo.training.distributed import (
@@ -27,7 +25,6 @@ from focused_stereo.training.distributed import (
     shutdown_distributed,
 )
 from focused_stereo.training.train import train
-from PIL import Image
 
 WORKER = """
 import sys
@@ -43,24 +40,9 @@ def free_port() -> int:
         return probe.getsockname()[1]
 
 
-def write_sparse_kitti(root, count: int, size=(64, 64)) -> None:
-    """Random pairs in the KITTI 2015 layout; sample i keeps a different share of valid pixels."""
-    rng = np.random.default_rng(0)
-    training = root / "training"
-    for folder in ("image_2", "image_3", "disp_occ_0"):
-        (training / folder).mkdir(parents=True)
-    for i in range(count):
-        name = f"{i:06d}_10.png"
-        for folder in ("image_2", "image_3"):
-            pixels = rng.integers(0, 256, (*size, 3), dtype=np.uint8)
-            Image.fromarray(pixels).save(training / folder / name)
-        disparity = torch.from_numpy(rng.uniform(1.0, 8.0, size).astype(np.float32))
-        valid = torch.from_numpy(rng.random(size) < 0.1 + 0.8 * i / count)
-        write_kitti_disparity(training / "disp_occ_0" / name, disparity, valid)
-
-
-def test_two_gloo_processes_match_one_process_on_the_global_batch(tiny_config, tmp_path):
-    write_sparse_kitti(tmp_path / "kitti", count=10)
+def test_two_gloo_processes_match_one_process_on_the_global_batch(tiny_config, sparse_kitti,
+                                                                 tmp_path):
+    sparse_kitti(tmp_path / "kitti", count=10)
     common = (
         "data.dataset=kitti2015",
         f"data.root={tmp_path / 'kitti'}",

@@ -2,18 +2,22 @@
 
 import json
 import os
+import random
 import signal
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 from focused_stereo.errors import CheckpointError, DeviceError, TrainingError, UserError
 from focused_stereo.models import Prediction
-from focused_stereo.training.build import build_loss
+from focused_stereo.training.build import build_dataset, build_loss
 from focused_stereo.training.checkpoint import load_model, read_checkpoint
 from focused_stereo.training.config import load_config, save_config
 from focused_stereo.training.train import rank_weights, train, weights_at
+
+from focused_loss.metrics import RegressionEvaluator
 
 
 def assert_same_state(path_a, path_b):
@@ -77,6 +81,34 @@ def test_resume_leaves_the_global_rng_as_an_uninterrupted_run(tiny_config, tmp_p
     train(tiny_config("data.length=6", "train.iterations=2"), tmp_path / "resumed", progress=False)
     train(cfg, tmp_path / "resumed", resume=True, progress=False)
     assert torch.equal(torch.get_rng_state(), straight)
+
+
+def _seed_global_generators(seed):
+    random.seed(seed)
+    np.random.seed(seed)  # noqa: NPY002  (the legacy global generator a checkpoint saves)
+    torch.manual_seed(seed)
+
+
+def _global_generator_states():
+    return random.getstate(), np.random.get_state(), torch.get_rng_state()  # noqa: NPY002
+
+
+def test_resume_restores_the_python_numpy_and_torch_generators(tiny_config, tmp_path):
+    """Training reseeds torch alone: the Python and NumPy generators of a resumed run come from
+    its checkpoint, not from whatever the resuming process left in them."""
+    cfg = tiny_config("data.length=6")
+    _seed_global_generators(0)
+    train(cfg, tmp_path / "straight", progress=False)
+    python, numpy, torch_state = _global_generator_states()
+    _seed_global_generators(0)
+    train(tiny_config("data.length=6", "train.iterations=2"), tmp_path / "resumed", progress=False)
+    _seed_global_generators(999)
+    train(cfg, tmp_path / "resumed", resume=True, progress=False)
+    resumed_python, resumed_numpy, resumed_torch = _global_generator_states()
+    assert resumed_python == python
+    assert resumed_numpy[0] == numpy[0] and np.array_equal(resumed_numpy[1], numpy[1])
+    assert resumed_numpy[2:] == numpy[2:]
+    assert torch.equal(resumed_torch, torch_state)
 
 
 KILL_AFTER_CHECKPOINT = """
@@ -158,6 +190,29 @@ def test_a_resume_may_change_the_validation_samples_and_validates_again(straight
     assert [(r["kind"], r["step"]) for r in records] == [("resume", 4), ("val", 4)]
     assert again.metrics != result.metrics  # validated on three scenes instead of two
     assert read_checkpoint(again.checkpoint)["metrics"] == again.metrics
+
+
+def test_validation_metrics_are_pooled_over_the_pixels_of_all_images(tiny_config, sparse_kitti,
+                                                                     tmp_path):
+    sparse_kitti(tmp_path / "kitti", count=4)
+    cfg = tiny_config("data.dataset=kitti2015", f"data.root={tmp_path / 'kitti'}",
+                      "data.train_split=training", "data.holdout=2", "train.iterations=1",
+                      "train.ckpt_every=0")
+    result = train(cfg, tmp_path / "run", progress=False)
+    model, _ = load_model(result.checkpoint)
+    model.eval()
+    expected = RegressionEvaluator()
+    counts = []
+    with torch.no_grad():
+        for sample in build_dataset(cfg, "val"):  # the held-out pairs, 50 % and 70 % valid
+            prediction = model(sample.left[None], sample.right[None])
+            expected.update(prediction.disparity, sample.disparity[None], sample.valid[None])
+            counts.append(int(sample.valid.sum()))
+    expected = expected.compute()
+    assert len(counts) == 2 and counts[0] < counts[1]
+    assert abs(expected["epe"] - expected["epe_per_image"]) > 1e-3  # the reductions differ here
+    for key in ("epe", "bad1", "bad3", "bad5"):
+        assert result.metrics[key] == pytest.approx(expected[key], rel=1e-5), key
 
 
 def test_non_finite_loss_stops_with_the_step_and_keeps_the_last_checkpoint(tiny_config, tmp_path):
