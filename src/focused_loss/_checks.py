@@ -110,6 +110,8 @@ def broadcastable(owner: str, name: str, tensor: Tensor, shape: torch.Size, *, t
     Raises:
         ValueError: it does not.
     """
+    if tensor.shape == shape:  # the usual case; torch.broadcast_shapes costs about 11 us
+        return
     try:
         result = torch.broadcast_shapes(tensor.shape, shape)
     except RuntimeError:
