@@ -129,8 +129,12 @@ def test_an_interval_around_zero_is_undecided():
     assert summary["verdicts"]["focused_improves_epe"]["fair"]["focused γ=0"] == "undecided"
 
 
+def _focused_better_on_every_seed():
+    return _runs([2.0, 2.2, 2.1], [2.1, 2.31, 2.19], [2.0, 2.2, 2.1], {0.0: [0.7, 0.72, 0.71]})
+
+
 def test_an_ensemble_between_its_members_does_not_beat_both():
-    runs = _runs([2.0, 2.2, 2.1], [2.1, 2.31, 2.19], [2.0, 2.2, 2.1], {0.0: [0.7, 0.72, 0.71]})
+    runs = _focused_better_on_every_seed()
     middle = next(r for r in runs if r["model"] == "focused" and r["seed"] == 1)
     middle["ensemble_epe"] = 2.25  # worse than the focused model (2.2), better than the baseline
     verdict = summarize(runs)["verdicts"]["ensemble_beats_both_members"]
@@ -139,7 +143,7 @@ def test_an_ensemble_between_its_members_does_not_beat_both():
 
 
 def test_ratio_at_least_lrc_compares_the_models_ratio_with_the_lrc_ratio():
-    runs = _runs([2.0, 2.2, 2.1], [2.1, 2.31, 2.19], [2.0, 2.2, 2.1], {0.0: [0.7, 0.72, 0.71]})
+    runs = _focused_better_on_every_seed()
     ranks = summarize(runs)["verdicts"]["confidence_ranks_errors"]["focused γ=0"]
     assert ranks["ratio_at_least_lrc"] is True  # ratios 0.7-0.72 >= LRC's 0.5
     for run in runs:

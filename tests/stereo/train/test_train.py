@@ -72,17 +72,6 @@ def test_resume_in_process_gives_the_same_weights(straight_run, tiny_config, tmp
     assert steps == [1, 2, 2, 2, 3, 4, 4]  # train 1-2, val 2, resume 2, train 3-4, val 4
 
 
-def test_resume_leaves_the_global_rng_as_an_uninterrupted_run(tiny_config, tmp_path):
-    """Checkpoints save the global generators; nothing in training draws from them (the data
-    loaders have generators of their own), so a resumed run ends where a straight one does."""
-    cfg = tiny_config("data.length=6")
-    train(cfg, tmp_path / "straight", progress=False)
-    straight = torch.get_rng_state()
-    train(tiny_config("data.length=6", "train.iterations=2"), tmp_path / "resumed", progress=False)
-    train(cfg, tmp_path / "resumed", resume=True, progress=False)
-    assert torch.equal(torch.get_rng_state(), straight)
-
-
 def _seed_global_generators(seed):
     random.seed(seed)
     np.random.seed(seed)  # noqa: NPY002  (the legacy global generator a checkpoint saves)
@@ -93,9 +82,11 @@ def _global_generator_states():
     return random.getstate(), np.random.get_state(), torch.get_rng_state()  # noqa: NPY002
 
 
-def test_resume_restores_the_python_numpy_and_torch_generators(tiny_config, tmp_path):
-    """Training reseeds torch alone: the Python and NumPy generators of a resumed run come from
-    its checkpoint, not from whatever the resuming process left in them."""
+def test_resume_leaves_the_global_rng_as_an_uninterrupted_run(tiny_config, tmp_path):
+    """Checkpoints save the global generators; nothing in training draws from them (the data
+    loaders have generators of their own), so a resumed run ends where a straight one does. The
+    Python and NumPy generators come from the checkpoint, not from whatever the resuming process
+    left in them (training reseeds torch alone)."""
     cfg = tiny_config("data.length=6")
     _seed_global_generators(0)
     train(cfg, tmp_path / "straight", progress=False)
