@@ -9,8 +9,11 @@ variance map :math:`b(c)` (:mod:`focused_loss.variance`) and a confidence prior 
     \ell^{L_1}_i = \frac{|y_i - f_i|}{b(c_i)} + \log b(c_i) - \log \tilde p(c_i), \qquad
     \ell^{L_2}_i = \frac{(y_i - f_i)^2}{2\, b(c_i)^2} + \log b(c_i) - \log \tilde p(c_i).
 
-With ``full=True`` the constants :math:`\log 2` (Laplace) or :math:`\tfrac12 \log 2\pi` (Gauss) and
-the prior's :math:`\log Z` are added, so :math:`\ell_i` is the exact negative log-likelihood
+The focused losses add a ridge :math:`\tfrac{\lambda}{2} z_i^2` on the confidence logit
+:math:`z_i = \operatorname{logit}(c_i)` (``logit_penalty``, :data:`DEFAULT_LOGIT_PENALTY` by
+default; ``0`` gives the formulas above exactly). With ``full=True`` the constants
+:math:`\log 2` (Laplace) or :math:`\tfrac12 \log 2\pi` (Gauss) and the prior's :math:`\log Z`
+are added, so that, without the ridge, :math:`\ell_i` is the exact negative log-likelihood
 :math:`-\log p(y_i \mid f_i, c_i) - \log p(c_i)`.
 
 Implementation notes, shared by every loss here:

@@ -202,7 +202,7 @@ class MultiScaleLoss(nn.Module):
         weights: one weight per scale, finest first. Reassign :attr:`weights` at any time (for a
             weight schedule); the new sequence must have the same length. Weights that depend
             on the batch go to :meth:`combine` with the :meth:`terms` of the call instead.
-        divide_by_scale: divide coarse targets by the width ratio (see
+        divide_by_scale: divide coarse targets by their scale (see
             :func:`~focused_loss.multiscale.downsample_target`).
 
     Call:

@@ -92,7 +92,7 @@ class CpuBudget:
     test_images: int | None = None
     preset: str = "cpu-small"
 
-    # Shares of a phase's steps at which the learning rate decays (the second also the point
+    # Shares of a phase's steps at which the learning rate decays (the first also the point
     # where the weights move).
     _MILESTONES = (0.6, 0.85)
 
