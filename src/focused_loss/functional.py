@@ -50,8 +50,12 @@ Implementation notes, shared by every loss here:
   ``log_b`` and the prior's ``neg_log_prob`` (for the closed-form configuration too), and returns
   its autograd gradient, whose graph joins the inputs' own. That one backward costs what the
   unfused composition costs, a forward and a backward with all their full-size intermediates; a
-  backward without ``create_graph`` uses the fused gradients only. Under :func:`torch.compile`
-  torch itself refuses double backward (AOTAutograd does not support it).
+  backward without ``create_graph`` uses the fused gradients only. Its first-order gradient is as
+  accurate as the fused one for every logit. Its second derivative keeps the error of torch's
+  ``logsigmoid`` double backward in the prior's term, up to about :math:`\gamma` times the dtype's
+  eps in absolute terms where the logit saturates (in float32 at logit 17, 14 % of a second
+  derivative of 3e-7). Under :func:`torch.compile` torch itself refuses double backward
+  (AOTAutograd does not support it).
 * The transforms of ``torch.func`` (``grad``, ``vmap``, ``jvp``, ``jacrev``) cannot run the
   fused function itself: its forward computes the gradients from ``ctx``, which those transforms
   do not allow. Autograd's own tools work: ``torch.autograd.grad``, with
@@ -632,6 +636,17 @@ def _grad_with_graph(
     return tuple(result)
 
 
+def _sigmoid_accurate_derivatives(logit: Tensor) -> Tensor:
+    """``sigmoid(logit)`` whose autograd derivatives, first and second, are accurate for every
+    logit. Autograd of ``torch.sigmoid`` takes dc/dl = c (1 - c) from the rounded c, which loses
+    1 - c as c nears 1 and is 0 once c rounds to 1 (logits above 16.6 in float32); here each sign
+    of the logit has its own form, whose exp cannot overflow and whose derivatives do not cancel.
+    """
+    positive = torch.exp(-logit.clamp(min=0.0))  # clamp passes the gradient at 0 to this branch
+    negative = torch.exp(logit.clamp(max=0.0))
+    return torch.where(logit >= 0, 1.0 / (1.0 + positive), negative / (1.0 + negative))
+
+
 def _differentiable_loss(
     spec: _KernelSpec,
     pred: Tensor,
@@ -659,7 +674,7 @@ def _differentiable_loss(
         confidence_input = confidence_input.to(spec.dtype)
         if spec.from_logits:
             logit = confidence_input
-            confidence = torch.sigmoid(logit)
+            confidence = _sigmoid_accurate_derivatives(logit)
             prior_term = spec.prior.neg_log_prob(confidence, logits=logit)
         else:
             confidence = confidence_input

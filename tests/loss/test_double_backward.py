@@ -213,3 +213,22 @@ def test_saved_inputs_are_the_callers_tensors():
     assert sorted(t.numel() for t in new) == [1, pred.numel(), pred.numel()]  # 1 / count, 2 maps
     (g,) = _grad(loss, pred)
     assert g.dtype == torch.bfloat16 and g.requires_grad
+
+
+@pytest.mark.parametrize("config", CONFIGS)
+@pytest.mark.parametrize("name", LOSSES)
+def test_first_order_gradient_with_graph_is_accurate_at_saturated_logits(name, config):
+    """In float32, the gradient that a create_graph backward returns equals the fused one where
+    the sigmoid saturates. Autograd of torch.sigmoid takes dc/dl = c (1 - c) from the rounded c,
+    which is 0 once c rounds to 1 (logits above 16.6): the data term and log b then dropped out,
+    and at l = 17 the gradient came out with the wrong sign."""
+    fn, _ = LOSSES[name]
+    vmap, prior = CONFIGS[config]
+    logits = torch.tensor([-30.0, -10.0, 0.0, 10.0, 12.0, 17.0, 30.0], requires_grad=True)
+    pred = torch.zeros(7)
+    target = torch.full((7,), 1000.0)
+    kwargs = dict(logits=logits, variance=vmap, prior=prior, logit_penalty=0.0, reduction="sum")
+    (with_graph,) = torch.autograd.grad(fn(pred, target, **kwargs), logits, create_graph=True)
+    (fused,) = torch.autograd.grad(fn(pred, target, **kwargs), logits)
+    assert with_graph.requires_grad
+    torch.testing.assert_close(with_graph, fused, rtol=1e-5, atol=0.0)
