@@ -800,17 +800,20 @@ def _linear_power_chunk(spec, pred, target, logits, mask, grad_pred_out, grad_lo
         one_plus_e = 1.0 + e
         positive = logits >= 0
         scaled_c = torch.where(positive, 1.0, e)
-        scaled_b = a * one_plus_e - k * scaled_c
+        scaled_complement = torch.where(positive, e, 1.0)
+        scaled_b = (a - k) * one_plus_e + k * scaled_complement  # see the eager b below
         inv_d = (scaled_b * one_plus_e).reciprocal()  # 1 / ((1 + e) D)
         high = scaled_b * inv_d  # 1 / (1 + e)
         c = scaled_c * high
-        complement = torch.where(positive, e, 1.0) * high
+        complement = scaled_complement * high
         inv_b = one_plus_e * one_plus_e * inv_d
         loss = torch.log(scaled_b if gamma == 1.0 else scaled_b * high)
     else:
         complement = torch.add(e, 1.0, out=scratch[3]).reciprocal_()
         c = e.mul_(complement)
-        b = torch.sub(c.new_full((), a), c, alpha=k, out=scratch[4])
+        # b = (a - k) + k (1 - c) rather than a - k c, which cancels where b is much less than a
+        # (a = 1.0001, k = 1: off by 1e-3 at c = 0.9999); a - k is taken in double precision.
+        b = torch.add(c.new_full((), a - k), complement, alpha=k, out=scratch[4])
         inv_b = torch.reciprocal(b, out=scratch[5])
         if gamma == 1.0:
             loss = b.div_(torch.maximum(c, complement, out=scratch[6])).log_()

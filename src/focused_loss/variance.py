@@ -119,7 +119,9 @@ class LinearVariance(VarianceMap):
         return self.a
 
     def __call__(self, confidence: Tensor) -> Tensor:
-        return torch.add(self.a, confidence, alpha=-self.k)
+        # (a - k) + k (1 - c): 1 - c is exact for c >= 1/2, where a - k c would cancel when b is
+        # much less than a; a - k is taken in double precision.
+        return torch.add(self.b_min, torch.rsub(confidence, 1.0), alpha=self.k)
 
     def grad_log_b(self, confidence: Tensor) -> Tensor:
         if type(self) is not LinearVariance:  # the closed form is of this class's own b(c)

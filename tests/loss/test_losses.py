@@ -144,6 +144,33 @@ def test_logit_gradient_keeps_its_relative_accuracy_where_the_sigmoid_saturates(
     torch.testing.assert_close(grad.double(), exact, rtol=1e-5, atol=0.0)
 
 
+@pytest.mark.parametrize("compiled", [False, True])
+@pytest.mark.parametrize("squared", [False, True])
+def test_closed_form_keeps_its_accuracy_when_b_min_is_far_below_b_max(squared, compiled):
+    # b = a - k c cancels where b << a: with a = 1.0001, k = 1 it was off by 7e-4 relative at
+    # c = 0.99999, in the loss and both gradients. (a - k) + k (1 - c) stays within float32's eps.
+    a, k = 1.0001, 1.0
+    logits = torch.tensor([8.0, 12.0, 17.0], requires_grad=True)
+    pred = torch.zeros(3, requires_grad=True)
+    target = torch.ones(3)
+    fn = FF.focused_l2_loss if squared else FF.focused_l1_loss
+    if compiled:
+        fn = torch.compile(fn, fullgraph=True)
+    loss = fn(pred, target, logits=logits, variance=LinearVariance(k=k, a=a),
+              logit_penalty=0.0, reduction="none")
+    grad_pred, grad_logits = torch.autograd.grad(loss.sum(), (pred, logits))
+    l64 = logits.detach().double()
+    c, q = torch.sigmoid(l64), torch.sigmoid(-l64)
+    b = (a - k) + k * q
+    scaled = 1.0 / b  # |d| / b with d = -1
+    h = scaled.square() if squared else scaled
+    exact_loss = (0.5 * h if squared else h) + torch.log(b) - torch.nn.functional.logsigmoid(l64)
+    exact_pred = -scaled / b if squared else -1.0 / b
+    exact_logits = q * (k * c * (h - 1.0) / b - 1.0)
+    for got, want in ((loss, exact_loss), (grad_pred, exact_pred), (grad_logits, exact_logits)):
+        torch.testing.assert_close(got.double(), want, rtol=3e-6, atol=0.0)
+
+
 def test_chunked_path_matches_reference_across_chunk_boundaries():
     # More elements than one CPU chunk, and not a multiple of it.
     shape = (1, 1, 613, 701)
