@@ -812,7 +812,7 @@ def _linear_power_chunk(spec, pred, target, logits, mask, grad_pred_out, grad_lo
         complement = torch.add(e, 1.0, out=scratch[3]).reciprocal_()
         c = e.mul_(complement)
         # b = (a - k) + k (1 - c) rather than a - k c, which cancels where b is much less than a
-        # (a = 1.0001, k = 1: off by 1e-3 at c = 0.9999); a - k is taken in double precision.
+        # (a = 1.0001, k = 1: 7e-4 relative at logit 17); a - k is taken in double precision.
         b = torch.add(c.new_full((), a - k), complement, alpha=k, out=scratch[4])
         inv_b = torch.reciprocal(b, out=scratch[5])
         if gamma == 1.0:
