@@ -23,7 +23,6 @@ from __future__ import annotations
 import json
 import math
 import multiprocessing
-import platform
 import statistics
 import time
 from collections.abc import Callable, Sequence
@@ -33,12 +32,11 @@ from pathlib import Path
 
 import torch
 
-import focused_loss
-import focused_stereo
 from focused_loss.functional import DEFAULT_LOGIT_PENALTY
 from focused_stereo.errors import ConfigError
 from focused_stereo.evaluation.evaluate import evaluate
 from focused_stereo.files import atomic_write_text
+from focused_stereo.provenance import provenance
 from focused_stereo.reproduce import CPU_BUDGETS, CpuBudget, GridRun, ablation_grid
 from focused_stereo.training.build import build_test_set
 from focused_stereo.training.config import TrainConfig, config_to_dict, updated_config
@@ -197,7 +195,8 @@ def run_study(
         iterations, pretrain_iterations, test_images: replace the budget's (smoke tests).
         output: the JSON file; default ``out_dir/study.json``.
         command: the command line that asked for the study, recorded in the JSON's
-            ``"provenance"`` with the package versions and the two base configurations.
+            ``"provenance"`` with the code's revision, the package versions, the machine
+            (:func:`focused_stereo.provenance.provenance`) and the two base configurations.
 
     Raises:
         ConfigError: an unknown budget, fewer than 2 seeds, or ``jobs < 1``.
@@ -273,9 +272,7 @@ def run_study(
         # less the seed, the pretrained checkpoint and each run's loss and head settings.
         "provenance": {
             "command": command,
-            "versions": {"focused_stereo": focused_stereo.__version__,
-                         "focused_loss": focused_loss.__version__,
-                         "torch": torch.__version__, "python": platform.python_version()},
+            **provenance(),
             "configs": {"pretrain": config_to_dict(pretrain_cfg),
                         "finetune": config_to_dict(finetune_cfg)},
         },

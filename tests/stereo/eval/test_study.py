@@ -6,6 +6,7 @@ import json
 import math
 
 import pytest
+import torch
 from focused_stereo.cli import main
 from focused_stereo.errors import ConfigError
 from focused_stereo.study import run_study, summarize, t_quantile_975
@@ -56,6 +57,8 @@ def test_study_file_has_the_schema_and_its_summary_comes_from_the_runs(toy_study
     provenance = written["provenance"]
     assert provenance["command"] == " ".join(["focused-stereo", "study", *TOY, "--out", str(out)])
     assert set(provenance["versions"]) == {"focused_stereo", "focused_loss", "torch", "python"}
+    assert provenance["machine"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert "revision" in provenance
     finetune = provenance["configs"]["finetune"]
     assert finetune["train"]["iterations"] == 2 and finetune["model"]["confidence_hidden"] == 32
     assert provenance["configs"]["pretrain"]["loss"]["name"] == "l1"

@@ -41,6 +41,7 @@ from focused_stereo.evaluation.ensemble import confidence_guided_ensemble
 from focused_stereo.evaluation.plots import PanelRow, RocCurve, save_panel, save_roc_plot
 from focused_stereo.evaluation.predict import predict_pair
 from focused_stereo.evaluation.report import write_metrics_json, write_report
+from focused_stereo.provenance import provenance
 from focused_stereo.training.build import uses_confidence
 from focused_stereo.training.checkpoint import load_model
 from focused_stereo.training.config import TrainConfig
@@ -210,8 +211,9 @@ def evaluate(
     Returns:
         The ``metrics.json`` content: ``{"models": {name: {"epe", "bad1", "bad3", "bad5",
         "d1_all", ["d1_bg", "d1_fg"], "auc_avr", "auc_opt", "ratio", "checkpoint", ...}},
-        "dataset", "resolution", "num_images", "conventions"}``; confidence fields are
-        ``None`` for rows without confidence.
+        "dataset", "resolution", "num_images", "conventions", "provenance"}``, the last from
+        :func:`focused_stereo.provenance.provenance`; confidence fields are ``None`` for rows
+        without confidence.
 
     Raises:
         ConfigError: no model, an argument out of its range, or an ensemble baseline without
@@ -454,6 +456,7 @@ def _metrics(rows: dict[str, _Row], *, dataset_name: str, resolution: tuple[int,
             "ensemble_fraction": fraction,
             "resolution_order": "[height, width]",
         },
+        "provenance": provenance(),
     }
 
 
