@@ -148,7 +148,7 @@ def test_logit_gradient_keeps_its_relative_accuracy_where_the_sigmoid_saturates(
 @pytest.mark.parametrize("squared", [False, True])
 def test_closed_form_keeps_its_accuracy_when_b_min_is_far_below_b_max(squared, compiled):
     # b = a - k c cancels where b << a: with a = 1.0001, k = 1 it was off by 7e-4 relative at
-    # c = 0.99999, in the loss and both gradients. (a - k) + k (1 - c) stays within float32's eps.
+    # logit 17, in the loss and both gradients. (a - k) + k (1 - c) stays within 3e-6.
     a, k = 1.0001, 1.0
     logits = torch.tensor([8.0, 12.0, 17.0], requires_grad=True)
     pred = torch.zeros(3, requires_grad=True)
