@@ -46,13 +46,19 @@ def real_parameter(
     *,
     above: float | None = None,
     at_least: float | None = None,
+    float32: bool = False,
 ) -> float:
     """``value`` as a finite float, checked against an open (``above``) or closed (``at_least``)
     lower bound.
 
+    With ``float32`` it must also be finite in float32 (magnitude at most 3.4e38): the losses
+    compute in float32 unless their inputs are wider, and a parameter that overflows there would
+    give inf or NaN, or a torch error deep inside a kernel, instead of an error naming it.
+
     Raises:
         TypeError: ``value`` is not a real number (a bool counts as none).
-        ValueError: ``value`` is NaN, infinite, or below the bound.
+        ValueError: ``value`` is NaN, infinite, below the bound, or (with ``float32``) beyond
+            float32's largest number.
     """
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise TypeError(f"{owner}: {name} must be a real number, got {type(value).__name__}")
@@ -63,7 +69,16 @@ def real_parameter(
         raise ValueError(f"{owner} needs {name} > {above:g}, got {name}={number}")
     if at_least is not None and not number >= at_least:
         raise ValueError(f"{owner} needs {name} >= {at_least:g}, got {name}={number}")
+    if float32 and not abs(number) <= FLOAT32_MAX:
+        raise ValueError(
+            f"{owner}: {name} must be finite in float32, where the loss computes (at most "
+            f"{FLOAT32_MAX:.3g} in magnitude), got {name}={number}"
+        )
     return number
+
+
+FLOAT32_MAX = torch.finfo(torch.float32).max
+FLOAT32_TINY = torch.finfo(torch.float32).tiny  # the smallest normal number
 
 
 def int_parameter(owner: str, name: str, value: object, *, at_least: int | None = None) -> int:

@@ -381,7 +381,8 @@ def _focused(
     bool_parameter(name, "full", full)
     bool_parameter(name, "validate_args", validate_args)
     if not torch.compiler.is_compiling():  # the modules check it once, at construction
-        logit_penalty = real_parameter(name, "logit_penalty", logit_penalty, at_least=0.0)
+        logit_penalty = real_parameter(name, "logit_penalty", logit_penalty, at_least=0.0,
+                                       float32=True)
     if validate_args and not torch.compiler.is_compiling():
         _validate_values(name, confidence, mask)
     variance_map = LinearVariance() if variance is None else resolve_variance(variance)

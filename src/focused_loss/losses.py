@@ -45,7 +45,8 @@ class _FocusedBase(nn.Module):
         owner = type(self).__name__
         self.reduction = reduction
         self.full = bool_parameter(owner, "full", full)
-        self.logit_penalty = real_parameter(owner, "logit_penalty", logit_penalty, at_least=0.0)
+        self.logit_penalty = real_parameter(owner, "logit_penalty", logit_penalty, at_least=0.0,
+                                            float32=True)
         self.validate_args = bool_parameter(owner, "validate_args", validate_args)
 
     def forward(

@@ -265,8 +265,9 @@ class MultiScaleLoss(nn.Module):
             raise TypeError(
                 f"MultiScaleLoss: weights must be one number per scale, got {weights!r}"
             )
-        values = tuple(real_parameter("MultiScaleLoss", f"weights[{i}]", w, at_least=0.0)
-                       for i, w in enumerate(weights))
+        values = tuple(
+            real_parameter("MultiScaleLoss", f"weights[{i}]", w, at_least=0.0, float32=True)
+            for i, w in enumerate(weights))
         if not values:
             raise ValueError("MultiScaleLoss: weights must name at least one scale")
         if expected is not None and len(values) != expected:

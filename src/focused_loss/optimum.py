@@ -102,7 +102,7 @@ def optimal_confidence(
         raise ValueError(f"{owner}: error has NaN values, which have no optimum")
     variance_map = resolve_variance(variance)
     prior_obj = resolve_prior(prior)
-    penalty = real_parameter(owner, "logit_penalty", logit_penalty, at_least=0.0)
+    penalty = real_parameter(owner, "logit_penalty", logit_penalty, at_least=0.0, float32=True)
     dtype = torch.promote_types(error.dtype, torch.float32)
     e = error.detach().to(dtype).abs()
     with torch.no_grad():

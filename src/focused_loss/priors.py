@@ -118,7 +118,7 @@ class PowerPrior(Prior):
     """
 
     def __init__(self, gamma: float = 1.0) -> None:
-        self.gamma = real_parameter(type(self).__name__, "gamma", gamma, at_least=0.0)
+        self.gamma = real_parameter(type(self).__name__, "gamma", gamma, at_least=0.0, float32=True)
 
     @property
     def log_normalizer(self) -> float:
@@ -204,15 +204,16 @@ class BetaPrior(Prior):
     """
 
     def __init__(self, alpha: float = 2.0, beta: float = 1.0) -> None:
-        self.alpha = real_parameter("BetaPrior", "alpha", alpha, above=0.0)
-        self.beta = real_parameter("BetaPrior", "beta", beta, above=0.0)
+        self.alpha = real_parameter("BetaPrior", "alpha", alpha, above=0.0, float32=True)
+        self.beta = real_parameter("BetaPrior", "beta", beta, above=0.0, float32=True)
         try:
             log_z = self.log_normalizer
         except OverflowError:  # math.lgamma of a huge parameter
             log_z = math.nan
-        if not math.isfinite(log_z):
+        # Finite in float32, where the loss adds it (full=True).
+        if not abs(log_z) <= torch.finfo(torch.float32).max:
             raise ValueError(f"BetaPrior: alpha={self.alpha} and beta={self.beta} are too large "
-                             "for a finite log normaliser")
+                             "for a finite log normaliser in float32")
 
     @property
     def log_normalizer(self) -> float:

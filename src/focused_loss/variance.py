@@ -18,7 +18,7 @@ from abc import ABC, abstractmethod
 import torch
 from torch import Tensor
 
-from ._checks import real_parameter
+from ._checks import FLOAT32_TINY, real_parameter
 from ._registry import Registry
 
 __all__ = [
@@ -88,8 +88,9 @@ class LinearVariance(VarianceMap):
             focused loss never amplifies an error beyond plain L1.
 
     Raises:
-        ValueError: if ``k <= 0``, ``a <= k`` (also after rounding to float32), or either is
-            not finite.
+        ValueError: if ``k <= 0``, ``a <= k`` (also after rounding to float32, where ``a - k``
+            must be at least its smallest normal number, 1.2e-38), or either is not finite in
+            float32.
 
     Example:
         >>> import torch
@@ -99,13 +100,15 @@ class LinearVariance(VarianceMap):
     """
 
     def __init__(self, k: float = 4.0, a: float = 5.0) -> None:
-        k = real_parameter("LinearVariance", "k", k, above=0.0)
-        a = real_parameter("LinearVariance", "a", a)
-        # In float32 too, where the loss is computed: a = 4.0000001 rounds to k = 4 there.
-        if not (a > k and _float32(a) - _float32(k) > 0):
+        k = real_parameter("LinearVariance", "k", k, above=0.0, float32=True)
+        a = real_parameter("LinearVariance", "a", a, float32=True)
+        # In float32 too, where the loss is computed: a = 4.0000001 rounds to k = 4 there, and a
+        # b_min below float32's smallest normal number makes |d| / b overflow.
+        if not (a > k and _float32(a) - _float32(k) >= FLOAT32_TINY):
             raise ValueError(
-                f"LinearVariance needs a > k so that b = a - k*c > 0 on [0, 1] (also in float32), "
-                f"got k={k}, a={a} (the paper uses a >= k + 1)"
+                f"LinearVariance needs a > k so that b = a - k*c > 0 on [0, 1] (also in float32, "
+                f"with a - k at least {FLOAT32_TINY:.3g}), got k={k}, a={a} (the paper uses "
+                "a >= k + 1)"
             )
         self.k = k
         self.a = a
@@ -151,7 +154,8 @@ class ExponentialVariance(VarianceMap):
         b_max: scale at zero confidence, :math:`b_{\max} > b_{\min}`.
 
     Raises:
-        ValueError: unless ``0 < b_min < b_max``, both finite.
+        ValueError: unless ``1.2e-38 <= b_min < b_max`` (float32's smallest normal number),
+            both finite in float32.
 
     Example:
         >>> import torch
@@ -161,8 +165,10 @@ class ExponentialVariance(VarianceMap):
     """
 
     def __init__(self, b_min: float = 1.0, b_max: float = 5.0) -> None:
-        b_min = real_parameter("ExponentialVariance", "b_min", b_min, above=0.0)
-        b_max = real_parameter("ExponentialVariance", "b_max", b_max)
+        # At least float32's smallest normal number: a subnormal b_min makes |d| / b overflow.
+        b_min = real_parameter("ExponentialVariance", "b_min", b_min, at_least=FLOAT32_TINY,
+                               float32=True)
+        b_max = real_parameter("ExponentialVariance", "b_max", b_max, float32=True)
         if not b_min < b_max:
             raise ValueError(
                 f"ExponentialVariance needs 0 < b_min < b_max, got b_min={b_min}, b_max={b_max}"

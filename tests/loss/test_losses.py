@@ -23,6 +23,7 @@ from focused_loss import (
     MultiScaleLoss,
     PowerPrior,
     UniformPrior,
+    optimal_confidence,
     priors,
     variance,
 )
@@ -508,7 +509,7 @@ def test_reduce_loss_refuses_a_weight_that_broadcasts_the_loss_up():
 def test_parameter_errors():
     with pytest.raises(ValueError, match="a > k"):
         LinearVariance(k=4.0, a=4.0)
-    with pytest.raises(ValueError, match=r"a > k .*\(also in float32\)"):
+    with pytest.raises(ValueError, match=r"a > k .*\(also in float32, with a - k at least"):
         LinearVariance(k=4.0, a=4.0000001)  # a - k rounds to 0 in float32: b(1) = 0
     with pytest.raises(ValueError, match="k > 0"):
         LinearVariance(k=0.0, a=1.0)
@@ -518,8 +519,32 @@ def test_parameter_errors():
         PowerPrior(-1.0)
     with pytest.raises(ValueError, match="alpha > 0"):
         BetaPrior(0.0, 1.0)
-    with pytest.raises(ValueError, match="too large for a finite log normaliser"):
-        BetaPrior(1e308, 1e308)  # math.lgamma overflows
+    with pytest.raises(ValueError, match="too large for a finite log normaliser in float32"):
+        BetaPrior(3e38, 3e38)  # log B = -4.2e38, past float32's largest number
+
+
+@pytest.mark.parametrize(
+    ("build", "message"),
+    [
+        # finite in float64 but not in float32: torch failed converting the scalar ("value
+        # cannot be converted to type float without overflow") or the loss gave 0 or inf
+        (lambda: PowerPrior(1e39), "gamma must be finite in float32"),
+        (lambda: BetaPrior(1e39, 1.0), "alpha must be finite in float32"),
+        (lambda: LinearVariance(k=1e39, a=2e39), "k must be finite in float32"),
+        (lambda: FocusedL1(logit_penalty=1e39), "logit_penalty must be finite in float32"),
+        (lambda: FF.focused_l1_loss(torch.zeros(3), torch.ones(3), logits=torch.zeros(3),
+                                    logit_penalty=1e39), "logit_penalty must be finite in float32"),
+        (lambda: optimal_confidence(torch.tensor([1.0, 10.0]), logit_penalty=1e39),
+         "logit_penalty must be finite in float32"),
+        (lambda: MultiScaleLoss(MaskedL1(), [1e39]), r"weights\[0\] must be finite in float32"),
+        # a b_min below float32's smallest normal number: |d| / b overflowed, or gave NaN
+        (lambda: LinearVariance(k=1e-40, a=2e-40), r"a - k at least 1.18e-38"),
+        (lambda: ExponentialVariance(b_min=1e-40, b_max=1.0), "b_min >= 1.17549e-38"),
+    ],
+)
+def test_parameters_beyond_float32_are_refused(build, message):
+    with pytest.raises(ValueError, match=message):
+        build()
 
 
 def test_registries_resolve_names():
