@@ -85,9 +85,9 @@ def downsample_target(
         TypeError: ``target`` is not a floating-point tensor, ``mask`` neither bool nor floating
             point, or ``size`` not two ints.
         ValueError: ``target`` is not :math:`(B, C, H, W)` with :math:`C, H, W \ge 1`, ``mask``
-            does not broadcast to it, a size is not positive, or (on the CPU; an asynchronous
-            device-side assert elsewhere, skipped under :func:`torch.compile`) a float weight is
-            negative, NaN or infinite.
+            does not broadcast to it, a size is not positive or exceeds the target's, or (on the
+            CPU; an asynchronous device-side assert elsewhere, skipped under
+            :func:`torch.compile`) a float weight is negative, NaN or infinite.
 
     Example:
         >>> import torch
@@ -104,6 +104,7 @@ def downsample_target(
     if len(size) != 2:
         raise ValueError(f"{owner}: size must be a pair of ints (h, w), got {size!r}")
     height, width = (int_parameter(owner, f"size[{i}]", n, at_least=1) for i, n in enumerate(size))
+    _check_coarser(owner, "size", (height, width), target)
     bool_parameter(owner, "divide_by_scale", divide_by_scale)
     return _downsample(target, mask, (height, width), divide_by_scale)
 
@@ -125,6 +126,18 @@ def _check_target(owner: str, target: Tensor, mask: Tensor | None) -> None:
         # inf / inf; the losses would never see either in the pooled coarse weights.
         ok = ((mask >= 0) & (mask < math.inf)).all()
         tensor_values(owner, "mask", ok, "must hold finite weights >= 0")
+
+
+def _check_coarser(owner: str, name: str, size: tuple[int, int], target: Tensor) -> None:
+    """Refuse a coarse size larger than the target's in either dimension: the adaptive pooling
+    of an unmatched grid would upsample without a word (as would a prediction with H and W
+    swapped)."""
+    full = (target.shape[-2], target.shape[-1])
+    if size[0] > full[0] or size[1] > full[1]:
+        raise ValueError(
+            f"{owner}: {name} of size (h, w) = {size} is larger than the target's (H, W) = "
+            f"{full} in a dimension; the target is only ever downsampled"
+        )
 
 
 def _downsample(
@@ -218,9 +231,9 @@ class MultiScaleLoss(nn.Module):
             floating-point tensor, or ``target`` or ``mask`` of a wrong dtype.
         ValueError: a weight is negative or not finite, a sequence's length differs from the
             number of weights, a prediction is not
-            :math:`(B, C, h, w)` with the target's :math:`B, C` and :math:`h, w \ge 1`, or the
-            target or mask is refused as in
-            :func:`~focused_loss.multiscale.downsample_target`.
+            :math:`(B, C, h, w)` with the target's :math:`B, C` and :math:`1 \le h \le H,
+            1 \le w \le W`, a scale's loss is not a scalar, or the target or mask is refused as
+            in :func:`~focused_loss.multiscale.downsample_target`.
 
     Example:
         >>> import torch
@@ -320,6 +333,14 @@ class MultiScaleLoss(nn.Module):
                 logits=None if logits is None else logits[s],
                 mask=coarse_mask,
             )
+            if not isinstance(value, Tensor) or value.dim() != 0:
+                # A per-pixel loss (reduction="none") would broadcast across scales, or fail
+                # deep inside the sum, instead of naming the cause.
+                shape = tuple(value.shape) if isinstance(value, Tensor) else type(value).__name__
+                raise ValueError(
+                    f"MultiScaleLoss: the loss of scale {s} must be a scalar tensor (a reduction "
+                    f"of 'mean' or 'sum'), got {shape}"
+                )
             terms.append(ScaleTerm(value, coarse_mask))
         return terms
 
@@ -376,6 +397,7 @@ class MultiScaleLoss(nn.Module):
                     f"{owner}: preds[{s}] must have shape (B, C, h, w) with the target's "
                     f"(B, C) = {tuple(target.shape[:2])} and h, w >= 1, got {tuple(pred.shape)}"
                 )
+            _check_coarser(owner, f"preds[{s}]", (pred.shape[-2], pred.shape[-1]), target)
 
     def extra_repr(self) -> str:
         return f"weights={self._weights}, divide_by_scale={self.divide_by_scale}"

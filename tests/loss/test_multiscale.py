@@ -225,6 +225,10 @@ T4 = torch.zeros(1, 1, 4, 4)
          "target must be a floating-point tensor"),
         (lambda: downsample_target(T4, torch.ones(4, dtype=torch.int64), (2, 2)), TypeError,
          "mask must be a bool or floating-point tensor"),
+        # adaptive pooling would upsample these without a word
+        (lambda: downsample_target(T4, None, (8, 8)), ValueError,
+         r"size of size \(h, w\) = \(8, 8\) is larger than the target's \(H, W\) = \(4, 4\)"),
+        (lambda: downsample_target(T4, None, (2, 5)), ValueError, "larger than the target's"),
     ],
 )
 def test_downsample_target_refuses_bad_input_by_name(call, error, message):
@@ -266,11 +270,28 @@ def test_float16_target_and_large_weights_do_not_overflow():
         ([T4], T4, torch.ones(3, dtype=torch.bool), ValueError, "mask of shape"),
         (T4, T4, None, TypeError, "preds must be a sequence"),
         ([T4.long()], T4, None, TypeError, r"preds\[0\] must be a floating-point tensor"),
+        # larger than the target, or H and W swapped: the coarse target would be upsampled
+        ([torch.zeros(1, 1, 8, 8)], T4, None, ValueError,
+         r"preds\[0\] of size \(h, w\) = \(8, 8\) is larger than the target's"),
+        ([torch.zeros(1, 1, 8, 2)], torch.zeros(1, 1, 2, 8), None, ValueError,
+         r"preds\[0\] .* larger than the target's \(H, W\) = \(2, 8\)"),
     ],
 )
 def test_multiscale_refuses_bad_shapes_by_name(preds, target, mask, error, message):
     with pytest.raises(error, match=f"MultiScaleLoss: .*{message}"):
         MultiScaleLoss(MaskedL1(), [1.0])(preds, target, mask=mask)
+
+
+def test_a_scale_loss_that_is_not_a_scalar_is_refused():
+    # Per-pixel losses would broadcast a coarse scale's map over the finer ones (a 1x1 scale)
+    # or fail inside the sum with torch's size mismatch.
+    ms = MultiScaleLoss(FocusedL1(reduction="none"), [1.0, 1.0])
+    target = torch.ones(1, 1, 4, 4)
+    for coarse in (1, 2):
+        preds = [torch.zeros(1, 1, 4, 4), torch.zeros(1, 1, coarse, coarse)]
+        with pytest.raises(ValueError, match=r"MultiScaleLoss: the loss of scale 0 must be a "
+                           r"scalar tensor .*got \(1, 1, 4, 4\)"):
+            ms(preds, target, logits=[torch.zeros_like(p) for p in preds])
 
 
 def test_a_mask_may_broadcast_over_channels_and_batch():
