@@ -252,6 +252,36 @@ def test_bad_input_raises(call, message):
         call()
 
 
+NAN_ERROR = torch.tensor([0.2, 0.5, float("nan"), float("inf")])
+ALL = torch.ones(4, dtype=torch.bool)
+
+
+@pytest.mark.parametrize(
+    "call",
+    [
+        lambda: roc_curve(torch.rand(4), NAN_ERROR, mask=ALL),
+        lambda: oracle_roc_curve(NAN_ERROR, mask=ALL),
+        lambda: sparsification_curve(torch.rand(4), NAN_ERROR, mask=ALL),
+        lambda: ause(torch.rand(4), NAN_ERROR, mask=ALL),
+        lambda: ConfidenceEvaluator().update(torch.rand(4), NAN_ERROR, mask=ALL),
+    ],
+    ids=["roc", "oracle_roc", "sparsification", "ause", "evaluator"],
+)
+def test_a_non_finite_error_inside_the_mask_is_refused(call):
+    # A model that predicts NaN on its hardest pixels used to score better: they were dropped.
+    with pytest.raises(ValueError, match="error is not finite where mask is true"):
+        call()
+
+
+def test_without_a_mask_a_non_finite_error_is_an_invalid_pixel():
+    conf = torch.tensor([0.9, 0.8, 0.3, 0.1])
+    curve = roc_curve(conf, NAN_ERROR, threshold=0.3, densities=[0.5, 1.0])
+    assert curve.tolist() == [0.0, 0.5]  # the two finite pixels only: the less confident wrong
+    masked = roc_curve(conf, NAN_ERROR, mask=torch.tensor([True, True, False, False]),
+                       threshold=0.3, densities=[0.5, 1.0])
+    assert torch.equal(masked, curve)
+
+
 EMPTY = torch.zeros(4, dtype=torch.bool)
 
 
@@ -306,6 +336,13 @@ def test_integer_confidence_and_error_are_refused_by_name(name, call, dtype):
          "threshold must be a real number"),
         (lambda: roc_curve(torch.rand(3), torch.rand(3), densities="0.5"), TypeError,
          "densities must be a sequence"),
+        # a bool would read as 1.0, where every other parameter refuses it
+        (lambda: roc_curve(torch.rand(3), torch.rand(3), densities=[True]), TypeError,
+         "densities must be real numbers, not bools"),
+        (lambda: roc_curve(torch.rand(3), torch.rand(3), densities=torch.tensor([True])),
+         TypeError, "densities must be real numbers, not bools"),
+        (lambda: sparsification_curve(torch.rand(3), torch.rand(3), fractions=[False, 0.5]),
+         TypeError, "fractions must be real numbers, not bools"),
         (lambda: roc_curve(torch.rand(3), torch.tensor([0.5, -2.0, 1.0])), ValueError,
          "error must be >= 0"),
         (lambda: auc(torch.full((20,), float("nan"))), ValueError, "curve must be finite"),

@@ -30,8 +30,9 @@ def images(seed, count=6, size=(24, 32), device="cpu"):
     logits[:, :, :4] = 30.0  # sigmoid saturates to exactly 1.0
     conf = torch.sigmoid(logits)
     error = torch.rand(count, 1, *size, generator=g) * 2.5 * (1.3 - conf)
-    error[0, 0, 0, :5] = float("inf")  # unknown ground truth
+    error[0, 0, 0, :5] = float("inf")  # unknown ground truth, which the mask leaves out
     mask = torch.rand(count, 1, *size, generator=g) > 0.15
+    mask[0, 0, 0, :5] = False
     return conf.to(device), error.to(device), mask.to(device)
 
 

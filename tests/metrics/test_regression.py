@@ -95,6 +95,12 @@ def test_d1_needs_both_the_absolute_and_the_relative_bound():
         (([1.0], torch.ones(1)), {}, TypeError, "error must be a tensor"),
         ((torch.ones(1), torch.ones(1, dtype=torch.long)), {}, TypeError,
          "target must be a floating-point tensor"),
+        # a signed residual or a NaN error or target would count as an inlier however wrong
+        ((torch.tensor([-10.0]), torch.ones(1)), {}, ValueError, "error must be >= 0 and not NaN"),
+        ((torch.tensor([float("nan")]), torch.ones(1)), {}, ValueError,
+         "error must be >= 0 and not NaN"),
+        ((torch.tensor([10.0]), torch.tensor([float("nan")])), {}, ValueError,
+         "target must not be NaN"),
     ],
 )
 def test_d1_refuses_bad_input(args, kwargs, error, message):

@@ -4,8 +4,10 @@ Conventions used throughout:
 
 - A higher confidence means more confident. Any real-valued score works here (only
   :class:`~focused_loss.metrics.ConfidenceEvaluator`'s whole-dataset histogram needs ``[0, 1]``).
-- ``error`` is the per-pixel absolute error ``|prediction - target|``. A pixel is valid where
-  ``mask`` is true and ``error`` is finite (an inf / NaN target makes the error non-finite).
+- ``error`` is the per-pixel absolute error ``|prediction - target|``. With a ``mask`` the
+  valid pixels are where it is true, and a non-finite error there is refused: a NaN or infinite
+  prediction would otherwise drop out of the ranking and flatter the score. Without one, a pixel
+  is valid where its error is finite (an inf / NaN target makes the error non-finite).
   A negative error at a valid pixel is refused: it is a signed residual, which would count as
   correct however large it is.
 - ``confidence`` and ``error`` must be floating-point tensors and ``mask`` a bool tensor; any
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import math
 import numbers
+from collections.abc import Sequence
 from typing import Literal
 
 import torch
@@ -51,6 +54,8 @@ def _grid(owner: str, values, default: Tensor, *, name: str, low_open: bool) -> 
         grid = default
     elif isinstance(values, Tensor) and values.is_complex():  # as_tensor would drop the imag
         raise TypeError(f"{owner}: {name} must be real, got {values.dtype}")
+    elif _holds_bools(values):  # True would read as 1.0, as nowhere else in the library
+        raise TypeError(f"{owner}: {name} must be real numbers, not bools, got {values!r}")
     else:
         try:
             grid = torch.as_tensor(values, dtype=torch.float64)
@@ -72,6 +77,15 @@ def _grid(owner: str, values, default: Tensor, *, name: str, low_open: bool) -> 
         interval = "(0, 1]" if low_open else "[0, 1)"
         raise ValueError(f"{owner}: {name} must lie in {interval}, got {grid.tolist()}")
     return grid
+
+
+def _holds_bools(values: object) -> bool:
+    if isinstance(values, Tensor):
+        return values.dtype == torch.bool
+    dtype = getattr(values, "dtype", None)  # a NumPy array
+    if dtype is not None:
+        return str(dtype) == "bool"
+    return isinstance(values, Sequence) and any(isinstance(v, bool) for v in values)
 
 
 def exceeds(error: Tensor, limit: float) -> Tensor:
@@ -111,8 +125,8 @@ def as_images(
         TypeError: ``confidence`` or ``error`` is not a floating-point tensor, or ``mask`` not a
             bool tensor.
         ValueError: the shapes differ, the input is empty, ``confidence`` is NaN or ``error``
-            negative at a valid pixel, or (without ``per_image``) no pixel is valid. Messages
-            start with ``owner``.
+            negative at a valid pixel, ``error`` is not finite where ``mask`` is true, or
+            (without ``per_image``) no pixel is valid. Messages start with ``owner``.
     """
     if confidence is not None:
         tensor_parameter(owner, "confidence", confidence)
@@ -136,7 +150,13 @@ def as_images(
     num_images = confidence.shape[0] if per_image and confidence.ndim >= 3 else 1
     valid = error.abs() < math.inf  # false for inf and NaN
     if mask is not None:
-        valid &= mask
+        if not bool(valid.logical_or(~mask).all()):
+            raise ValueError(
+                f"{owner}: error is not finite where mask is true (a NaN or infinite "
+                "prediction?); leave such pixels out of the mask, or give no mask to count "
+                "every non-finite error as invalid"
+            )
+        valid = mask
     valid = valid.reshape(-1)
     conf, err = confidence.reshape(-1), error.reshape(-1)
     if not per_image and not bool(valid.any()):

@@ -7,7 +7,7 @@ from collections.abc import Iterable, Sequence
 import torch
 from torch import Tensor
 
-from focused_loss._checks import real_parameter, tensor_parameter
+from focused_loss._checks import real_parameter, tensor_parameter, tensor_values
 
 
 def check_thresholds(owner: str, thresholds: Sequence[float]) -> tuple[float, ...]:
@@ -62,7 +62,11 @@ def d1_outliers(
     Raises:
         TypeError: ``error`` or ``target`` is not a floating-point tensor, or a threshold not a
             real number.
-        ValueError: their shapes differ, or a threshold is negative, NaN or infinite.
+        ValueError: their shapes differ, a threshold is negative, NaN or infinite, ``error`` is
+            negative or NaN anywhere (a signed residual, or an invalid pixel left in: such a
+            pixel would count as an inlier), or ``target`` is NaN anywhere. Give invalid pixels
+            any finite values and drop them with the mask afterwards. (On the CPU; an
+            asynchronous device-side assert elsewhere.)
 
     Example:
         >>> d1_outliers(torch.tensor([4.0, 4.0]), torch.tensor([50.0, 100.0])).tolist()
@@ -76,6 +80,11 @@ def d1_outliers(
                          f"{tuple(error.shape)} and {tuple(target.shape)}")
     abs_threshold = real_parameter(owner, "abs_threshold", abs_threshold, at_least=0.0)
     rel_threshold = real_parameter(owner, "rel_threshold", rel_threshold, at_least=0.0)
+    # `>= 0` is false for NaN as well: one reduction refuses both.
+    tensor_values(owner, "error", (error >= 0).all(), "must be >= 0 and not NaN (an absolute "
+                  "error; give invalid pixels a finite value and mask them afterwards)")
+    tensor_values(owner, "target", ~target.isnan().any(), "must not be NaN (give invalid pixels "
+                  "a finite value and mask them afterwards)")
     return (error > abs_threshold) & (error > rel_threshold * target.abs())
 
 
