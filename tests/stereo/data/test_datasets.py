@@ -176,6 +176,8 @@ def test_kitti_errors(trees, tmp_path):
     shutil.rmtree(root / "training/disp_noc_0")
     with pytest.raises(FileNotFoundError, match="disp_noc_0"):
         KITTI2015(root, occ=False)
+    with pytest.raises(TypeError, match="occ must be True or False, got 'no'"):
+        KITTI2015(root, occ="no")  # a true string: it used to read disp_occ_0
     (root / "training/disp_occ_0/000001_10.png").unlink()
     with pytest.raises(ValueError, match="000001_10.png"):
         KITTI2015(root)

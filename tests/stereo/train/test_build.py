@@ -32,6 +32,8 @@ def test_registries_list_their_names():
     [
         ("loss.name=huber", "loss.name", build_loss),
         ("loss.prior=gauss", "loss.prior", build_loss),
+        # the baseline does not use it, but would save it in its run's config
+        ("loss.name=l1 loss.prior=gauss", "loss.prior", build_loss),
         ("model.name=raft", "model.name", build_model),
         ("data.dataset=sintel", "data.dataset", lambda cfg: build_dataset(cfg, "train")),
         ("data.difficulty=brutal", "data.difficulty", lambda cfg: build_dataset(cfg, "train")),
@@ -39,7 +41,7 @@ def test_registries_list_their_names():
 )
 def test_unknown_names_list_the_available_ones(tiny_config, override, key, build):
     with pytest.raises(ConfigError, match=key) as info:
-        build(tiny_config(override))
+        build(tiny_config(*override.split()))
     assert "\n" not in str(info.value)
 
 

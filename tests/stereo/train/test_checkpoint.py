@@ -68,20 +68,28 @@ def test_missing_checkpoint(tmp_path):
     assert _one_line(info.value) == f"{tmp_path / 'absent.pt'}: checkpoint not found"
 
 
-@pytest.mark.parametrize("damage", ["garbage", "truncated", "pickled code"])
-def test_corrupt_checkpoint(straight_run, tmp_path, damage):
+@pytest.mark.parametrize(
+    ("damage", "reason"),
+    [
+        # torch's own text is only the pickle key, "105": the type says what it means
+        ("garbage", "(KeyError: 105)"),
+        ("truncated", "(RuntimeError: PytorchStreamReader failed reading zip archive: failed "
+                      "finding central directory)"),
+        ("pickled code", "(torch.load(weights_only=True) refused it: "),
+    ],
+)
+def test_corrupt_checkpoint(straight_run, tmp_path, damage, reason):
     _, result = straight_run
     path = tmp_path / "bad.pt"
     data = result.checkpoint.read_bytes()
     if damage == "pickled code":
         torch.save({"model": pytest.raises}, path)  # a function: refused by weights_only
     else:
-        path.write_bytes(b"not a checkpoint at all" if damage == "garbage"
-                         else data[: len(data) // 2])
+        path.write_bytes(b"hi\n" if damage == "garbage" else data[: len(data) // 2])
     with pytest.raises(CheckpointError) as info:
         load_model(path)
     message = _one_line(info.value)
-    assert message.startswith(f"{path}: not a readable checkpoint")
+    assert message.startswith(f"{path}: not a readable checkpoint {reason}")
     # Not torch's advice to load it with weights_only=False, which would run the file's code.
     assert "False" not in message
 

@@ -84,6 +84,11 @@ def test_overrides_are_coerced_to_the_field_types():
         ("optim.betas=[0.9, .inf]", "config key 'optim.betas' must be finite"),
         ("loss.weight_schedule=[[0, [1.0, .inf]]]", "'loss.weight_schedule' must be finite"),
         ("loss.logit_penalty=-1", "config key loss.logit_penalty: FocusedL1 needs logit_penalty"),
+        # finite in float64, but inf in the float32 loss: a torch error deep in the first step
+        ("loss.logit_penalty=1e39", "config key loss.logit_penalty: FocusedL1: logit_penalty "
+         "must be finite in float32"),
+        ("loss.gamma=1e39", "config key loss.gamma: PowerPrior: gamma must be finite in float32"),
+        ("loss.gamma={a: 1, a: 2}", "line 1: key 'a' is given twice"),
         ("train.device=tpu", "config key 'train.device' must be"),
         ("train.device=cuda:x", "config key 'train.device' must be"),
         ("train.seed=1234567890123456789012345", "config key 'train.seed' must be in [0, 2**63"),
@@ -122,6 +127,23 @@ def test_yaml_file_with_unknown_key_names_file_and_key(tmp_path):
         load_config(path)
     assert str(path) in str(info.value) and "'model.widht'" in str(info.value)
     assert "valid keys in model: " in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("text", "fragment"),
+    [
+        # PyYAML keeps the last copy: the first section's gamma would be lost without a word
+        ("loss:\n  gamma: 0.0\ntrain:\n  iterations: 100\nloss:\n  k: 2.0\n",
+         "line 5: key 'loss' is given twice (first on line 1)"),
+        ("loss:\n  gamma: 0.0\n  gamma: 2.0\n", "line 3: key 'gamma' is given twice"),
+    ],
+)
+def test_a_key_given_twice_is_refused_with_its_lines(tmp_path, text, fragment):
+    path = tmp_path / "twice.yaml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert str(info.value).startswith(f"{path}: ") and fragment in str(info.value)
 
 
 def test_a_section_that_is_not_a_mapping_is_named(tmp_path):

@@ -427,7 +427,9 @@ testing/
         seed: int = 0,
     ) -> None:
         self.split = _choice("split", split, ("training", "testing"))
-        self.occ = bool(occ)
+        if not isinstance(occ, bool):  # "no" or 0 would read as True or False by truth value
+            raise TypeError(f"occ must be True or False, got {occ!r}")
+        self.occ = occ
         super().__init__(root, transform=transform, seed=seed)
 
     def index(self) -> list[PairFiles]:

@@ -158,6 +158,9 @@ def build_loss(cfg: TrainConfig, *, reduction: str = "mean") -> MultiScaleLoss:
             valid-pixel counts of all processes itself).
     """
     entry = _lookup(_LOSSES, cfg.loss.name, "loss.name")
+    # Checked for every loss, the baseline's too: a misspelt prior would otherwise be saved in
+    # the run's config and surface only when a later run fine-tunes with a focused loss.
+    _lookup(_PRIORS, cfg.loss.prior, "loss.prior")
     weights = cfg.loss.weight_schedule[0][1]
     if len(weights) != NUM_SCALES:
         raise ConfigError(

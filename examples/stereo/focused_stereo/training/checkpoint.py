@@ -238,15 +238,20 @@ def _load(source: Path | io.BytesIO, path: Path, map_location: Any) -> Any:
     try:
         return torch.load(source, map_location=map_location, weights_only=True)
     except Exception as error:  # torch raises many types for damaged files; all mean "unreadable"
-        text = str(error)
-        reason = text.splitlines()[0] if text else type(error).__name__
+        text = str(error).strip()
+        # The exception's type and its first sentence: some errors say only a pickle key
+        # (KeyError '105'), others a paragraph of advice after the cause.
+        first = text.splitlines()[0].split(". ")[0].rstrip(".") if text else ""
+        reason = f"{type(error).__name__}: {first}" if first else type(error).__name__
         marker = "WeightsUnpickler error:"
         if marker in text:
             # Only the cause: torch's first line advises weights_only=False, which would run
             # whatever code the file holds.
             cause = text.split(marker, 1)[1].strip().splitlines()
             reason = "torch.load(weights_only=True) refused it" + (f": {cause[0]}" if cause else "")
-        raise CheckpointError(f"{path}: not a readable checkpoint ({reason[:200]})") from None
+        if len(reason) > 200:
+            reason = reason[:197] + "..."
+        raise CheckpointError(f"{path}: not a readable checkpoint ({reason})") from None
 
 
 def read_checkpoint(path: str | os.PathLike, map_location: Any = "cpu") -> dict[str, Any]:

@@ -426,6 +426,35 @@ def updated_config(cfg: TrainConfig, **sections: dict[str, Any]) -> TrainConfig:
     return config_from_dict(data)
 
 
+class _StrictLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, refusing a key given twice in one mapping: PyYAML keeps the last
+    copy, so a repeated section would silently drop every key of the first."""
+
+
+def _unique_key_mapping(loader: _StrictLoader, node: yaml.MappingNode) -> dict[Any, Any]:
+    first_line: dict[Any, int] = {}
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node)
+        try:
+            seen = first_line.get(key)
+        except TypeError:  # an unhashable key: PyYAML's own error below names it
+            continue
+        line = key_node.start_mark.line + 1
+        if seen is not None:
+            raise ConfigError(f"line {line}: key {key!r} is given twice (first on line {seen}); "
+                              "give each key once")
+        first_line[key] = line
+    return loader.construct_mapping(node)
+
+
+_StrictLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _unique_key_mapping)
+
+
+def _read_yaml(text: str) -> Any:
+    """``text`` parsed as YAML (safe types only), a repeated key refused with ConfigError."""
+    return yaml.load(text, Loader=_StrictLoader)  # noqa: S506 - a SafeLoader subclass
+
+
 def _apply_override(data: dict[str, Any], override: str) -> None:
     key, sep, raw = override.partition("=")
     key = key.strip()
@@ -449,7 +478,9 @@ def _apply_override(data: dict[str, Any], override: str) -> None:
             raise ConfigError(f"config key '{'.'.join(parts[: depth + 1])}' is {kind}")
         if last:
             try:
-                node[part] = yaml.safe_load(raw)
+                node[part] = _read_yaml(raw)
+            except ConfigError as error:
+                raise ConfigError(f"override {override!r}: {error}") from None
             except yaml.YAMLError as error:
                 raise ConfigError(
                     f"override {override!r}: value is not valid YAML ({error})"
@@ -509,7 +540,9 @@ def load_config(name_or_path: str | Path, overrides: Sequence[str] = ()) -> Trai
             f"config file not found: {path} (presets: {', '.join(available_presets())})"
         )
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = _read_yaml(path.read_text()) or {}
+    except ConfigError as error:
+        raise ConfigError(f"{path}: {error}") from None
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as error:
         raise ConfigError(f"{path}: not a readable YAML config ({error})".splitlines()[0]) from None
     if not isinstance(data, dict):
