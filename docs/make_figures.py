@@ -23,7 +23,10 @@ LOSS_FIGURE = "loss_vs_confidence.png"
 OPTIMUM_FIGURE = "optimal_confidence.png"
 RESULTS = Path(__file__).resolve().parents[1] / "examples" / "stereo" / "results"
 #: The study files the Reproduction page shows: (JSON, figure, tables).
-STUDIES = (("cpu-study.json", "study_default.png", "study_default.rst"),)
+STUDIES = (
+    ("cpu-study.json", "study_default.png", "study_default.rst"),
+    ("cpu-study-amd-epyc.json", "study_amd_epyc.png", "study_amd_epyc.rst"),
+)
 ERRORS = (0.1, 10.0)  # the paper's small and large absolute error
 GAMMAS = (0.0, 1.0)
 ABLATION_GAMMAS = (0.0, 0.5, 1.0, 2.0, 5.0)  # the paper's Table 1

@@ -17,20 +17,27 @@ def load_script():
 
 
 def test_main_writes_pngs_and_the_study_tables(tmp_path):
-    paths = load_script().main(tmp_path / "figures")
+    script = load_script()
+    paths = script.main(tmp_path / "figures")
     assert [p.name for p in paths] == ["loss_vs_confidence.png", "optimal_confidence.png",
-                                       "study_default.png", "study_default.rst"]
-    for path in paths[:3]:
+                                       "study_default.png", "study_default.rst",
+                                       "study_amd_epyc.png", "study_amd_epyc.rst"]
+    for path in paths[:3] + paths[4:5]:
         data = path.read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n"
         assert len(data) > 10_000  # curves drawn, not an empty canvas
-    tables = paths[3].read_text()
-    # every verdict of the committed study appears in the page's tables
-    study = json.loads((load_script().RESULTS / "cpu-study.json").read_text())
-    for protocol in study["summary"]["verdicts"]["focused_improves_epe"].values():
-        for verdict in protocol.values():
-            assert f"**{verdict}**" in tables
-    assert "focused γ=1, λ=0" in tables
+    # every verdict of each committed study appears in its page's tables
+    for (source, _, tables), table_path in zip(script.STUDIES, (paths[3], paths[5]), strict=True):
+        tables_text = table_path.read_text()
+        assert table_path.name == tables
+        study = json.loads((script.RESULTS / source).read_text())
+        verdicts = study["summary"]["verdicts"]
+        for protocol in verdicts["focused_improves_epe"].values():
+            for verdict in protocol.values():
+                assert f"**{verdict}**" in tables_text
+        ensemble = verdicts["ensemble_beats_both_members"]
+        assert f"in {ensemble['wins']} of {ensemble['of']} cases" in tables_text
+        assert "focused γ=1, λ=0" in tables_text
 
 
 @pytest.mark.parametrize("gamma", [0.0, 1.0])
