@@ -12,6 +12,7 @@ agree up to floating-point summation order, not bit for bit.
 
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -32,6 +33,21 @@ from focused_stereo.cli import main
 sys.exit(main(["train", "--config", sys.argv[1], "--run-dir", sys.argv[2], "--no-progress",
                "--threads", "1"]))
 """
+
+
+def run_group(command: list[str], timeout: float) -> subprocess.CompletedProcess:
+    """Run ``command`` in a session of its own, so that a timeout kills torchrun's workers too
+    (left alone, a hung worker would outlive the test)."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True, start_new_session=True)
+    try:
+        stdout, stderr = process.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(process.pid, signal.SIGKILL)
+        process.communicate()
+        raise
+    return subprocess.CompletedProcess(command, process.returncode, stdout, stderr)
 
 
 def free_port() -> int:
@@ -70,8 +86,7 @@ def test_two_gloo_processes_match_one_process_on_the_global_batch(tiny_config, s
         str(config_path),
         str(tmp_path / "ddp"),
     ]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    process = subprocess.run(command, env=env, capture_output=True, text=True, timeout=180)
+    process = run_group(command, timeout=180)
     assert process.returncode == 0, process.stderr[-3000:]
     assert process.stdout.count("trained 3 steps") == 1  # the main process alone reports
     assert process.stderr.count("DistributedDataParallel over 2 processes (gloo)") == 1
@@ -88,6 +103,22 @@ def test_two_gloo_processes_match_one_process_on_the_global_batch(tiny_config, s
     # Rank 0 alone logs: one record per step.
     log = (tmp_path / "ddp" / "log.jsonl").read_text().splitlines()
     assert [r["step"] for r in map(json.loads, log) if r["kind"] == "train"] == [1, 2, 3]
+
+
+def test_two_processes_finish_when_the_last_step_validates_and_saves(tiny_config, tmp_path):
+    # Rank 1 used to ask the file system whether last.pt existed while rank 0 was still writing
+    # it, save a second time, and wait in a collective that rank 0 never joined.
+    config_path = tmp_path / "ddp.yaml"
+    save_config(tiny_config("train.iterations=2", "train.ckpt_every=2", "train.val_every=2"),
+                config_path)
+    script = tmp_path / "worker.py"
+    script.write_text(WORKER)
+    command = [sys.executable, "-m", "torch.distributed.run", "--nnodes=1", "--nproc_per_node=2",
+               "--master_addr=127.0.0.1", f"--master_port={free_port()}", str(script),
+               str(config_path), str(tmp_path / "ddp")]
+    process = run_group(command, timeout=120)
+    assert process.returncode == 0, process.stderr[-3000:]
+    assert read_checkpoint(tmp_path / "ddp" / "checkpoints" / "last.pt")["step"] == 2
 
 
 def test_one_process_under_torchrun_joins_a_process_group(monkeypatch):

@@ -271,6 +271,7 @@ class _Trainer:
         cfg, ctx = self.cfg, self.ctx
         if ctx.is_main:  # what a process killed while saving left behind
             remove_stale_temporaries(self.checkpoint_dir)
+        self.resumed = resume
         if resume:
             self._resume()
         else:
@@ -479,7 +480,10 @@ class _Trainer:
         )
         started, started_step = time.perf_counter(), self.step
         validated_at = self.step
-        saved_at: int | None = self.step
+        # The step whose state the newest checkpoint holds, as this process knows it: never read
+        # from the file system, where rank 0 may still be writing last.pt while another rank
+        # looks (a rank that then saved again would wait in a collective rank 0 never joins).
+        saved_at: int | None = self.step if self.resumed else None
         try:
             while self.step < run.iterations:
                 epoch, skip = divmod(self.step, self.batches_per_epoch)
@@ -533,7 +537,7 @@ class _Trainer:
             if validated_at != self.step or not self.metrics:
                 self._validate_and_log()
                 saved_at = None  # the last checkpoint must carry these metrics
-            if saved_at != self.step or not self.last.exists():
+            if saved_at != self.step:
                 self.save()
         finally:
             bar.close()
