@@ -24,11 +24,10 @@ from typing import Any
 
 import torch
 
-from focused_stereo.data.datasets import FlyingThings3D
 from focused_stereo.errors import UserError
 from focused_stereo.evaluation.evaluate import DEFAULT_RESOLUTIONS, evaluate
 from focused_stereo.evaluation.report import format_table
-from focused_stereo.training.build import build_test_set
+from focused_stereo.training.build import build_dataset, build_test_set
 from focused_stereo.training.config import TrainConfig, load_config, updated_config
 from focused_stereo.training.distributed import resolve_device
 from focused_stereo.training.train import train
@@ -183,9 +182,6 @@ def _check_paper_requirements(root: Path | None, device: str) -> None:
             else f"--device {device} is not a GPU"
         raise UserError(f"--preset paper needs a CUDA GPU ({available}): it trains the full "
                         "DispFullNet for 170k iterations per model; use --preset cpu on a CPU")
-    # Fail now, not after hours of training, if the test split is missing.
-    FlyingThings3D(root, split="train")
-    FlyingThings3D(root, split="test")
 
 
 def run_reproduce(
@@ -207,6 +203,7 @@ def run_reproduce(
 
     Raises:
         UserError: ``paper`` without ``root`` or without a GPU; an unknown preset.
+        DatasetError: FlyingThings3D files that do not pair up (before any training).
         FileNotFoundError: ``root`` without the FlyingThings3D layout.
     """
     runs = ablation_grid(PAPER_GAMMAS if gammas is None else gammas)
@@ -219,6 +216,10 @@ def run_reproduce(
         cfg = updated_config(load_config("paper-flyingthings3d"), data={"root": str(root)},
                              train=run)
         dataset_name, resolution = "flyingthings3d", DEFAULT_RESOLUTIONS["flyingthings3d"]
+        # Fail now, not after hours of training, if a split is missing or its files do not pair
+        # up; through the registry, whose errors are the CLI's one-line ones.
+        build_dataset(cfg, "train")
+        build_test_set(dataset_name, root, cfg)
     elif preset == "cpu":
         budget = CPU_BUDGETS["default"]
         phase = dict(iterations=iterations, test_images=test_images, device=device)

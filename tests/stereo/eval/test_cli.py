@@ -288,6 +288,23 @@ def test_reproduce_paper_needs_data_and_gpu(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
+def test_reproduce_paper_refuses_unpaired_files_before_training(tmp_path, capsys, monkeypatch):
+    # Passed the GPU check (faked here), the FlyingThings3D tree used to be read by the class
+    # directly: its ValueError left a traceback instead of the one-line dataset error.
+    import focused_stereo.reproduce as reproduce
+
+    monkeypatch.setattr(reproduce, "resolve_device", lambda device: torch.device("cuda", 0))
+    for side in ("left", "right"):
+        folder = tmp_path / "ft3d" / "frames_cleanpass" / "TRAIN" / "A" / "0000" / side
+        folder.mkdir(parents=True)
+        Image.fromarray(np.zeros((4, 4, 3), dtype=np.uint8)).save(folder / "0006.png")
+    assert main(["reproduce", "--preset", "paper", "--root", str(tmp_path / "ft3d"),
+                 "--out", str(tmp_path / "o")]) == 2
+    message = _one_line_error(capsys, "reproduce")
+    assert "dataset 'flyingthings3d' (split 'train')" in message and "disparity" in message
+    assert not (tmp_path / "o").exists()
+
+
 def _free_port():
     import socket
 
