@@ -17,7 +17,9 @@ import socket
 import subprocess
 import sys
 
+import pytest
 import torch
+from focused_stereo.errors import DeviceError
 from focused_stereo.training.checkpoint import read_checkpoint
 from focused_stereo.training.config import save_config
 from focused_stereo.training.distributed import (
@@ -119,6 +121,16 @@ def test_two_processes_finish_when_the_last_step_validates_and_saves(tiny_config
     process = run_group(command, timeout=120)
     assert process.returncode == 0, process.stderr[-3000:]
     assert read_checkpoint(tmp_path / "ddp" / "checkpoints" / "last.pt")["step"] == 2
+
+
+def test_one_numbered_gpu_for_every_process_of_a_node_is_refused(monkeypatch):
+    # Each process would call set_device(cuda:1), and NCCL fail with "Duplicate GPU detected";
+    # refused before any CUDA call, so this runs on a machine without a GPU.
+    for name, value in {"RANK": "1", "WORLD_SIZE": "2", "LOCAL_RANK": "1",
+                        "LOCAL_WORLD_SIZE": "2"}.items():
+        monkeypatch.setenv(name, value)
+    with pytest.raises(DeviceError, match="train.device is 'cuda:1', one GPU for all 2 processes"):
+        init_distributed("cuda:1", what="train.device")
 
 
 def test_one_process_under_torchrun_joins_a_process_group(monkeypatch):

@@ -96,11 +96,20 @@ def init_distributed(device: str, *, what: str = "device") -> DistContext:
         what: where ``device`` comes from, for error messages (``"train.device"``...).
 
     Raises:
-        DeviceError: an unknown device, or a CUDA device this machine lacks.
+        DeviceError: an unknown device, a CUDA device this machine lacks, or ``cuda:N`` for
+            several processes of one node.
     """
     world_size = _env_int("WORLD_SIZE", 1)
     rank = _env_int("RANK", 0)
     local_rank = _env_int("LOCAL_RANK", 0)
+    if _env_int("LOCAL_WORLD_SIZE", 1) > 1 and device.startswith("cuda:"):
+        # Every process of the node would take that one GPU, and NCCL fail at its first
+        # collective ("Duplicate GPU detected").
+        raise DeviceError(
+            f"{what} is '{device}', one GPU for all {_env_int('LOCAL_WORLD_SIZE', 1)} processes "
+            "of this node; under torchrun use 'cuda' (or auto), which gives each process the GPU "
+            "of its local rank, and choose the GPUs with CUDA_VISIBLE_DEVICES"
+        )
     resolved = resolve_device(device, local_rank, what=what)
     launched = world_size > 1 or dist.is_torchelastic_launched()
     owns_group = launched and not dist.is_initialized()
