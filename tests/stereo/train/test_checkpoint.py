@@ -68,6 +68,17 @@ def test_missing_checkpoint(tmp_path):
     assert _one_line(info.value) == f"{tmp_path / 'absent.pt'}: checkpoint not found"
 
 
+def test_a_run_folder_given_as_checkpoint_names_the_file_inside(straight_run, tmp_path):
+    _, result = straight_run
+    run_dir = result.checkpoint.parents[1]
+    with pytest.raises(CheckpointError) as info:
+        load_model(run_dir)
+    assert _one_line(info.value) == (f"{run_dir}: a folder, not a checkpoint file; its run's "
+                                     f"newest checkpoint is {result.checkpoint}")
+    with pytest.raises(CheckpointError, match="a folder, not a checkpoint file$"):
+        load_model(tmp_path)
+
+
 @pytest.mark.parametrize(
     ("damage", "reason"),
     [

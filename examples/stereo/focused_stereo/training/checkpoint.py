@@ -266,6 +266,10 @@ def read_checkpoint(path: str | os.PathLike, map_location: Any = "cpu") -> dict[
             one line naming the file.
     """
     path = Path(path)
+    if path.is_dir():  # a run folder, most likely: name the file inside it
+        last = path / "checkpoints" / "last.pt"
+        hint = f"; its run's newest checkpoint is {last}" if last.is_file() else ""
+        raise CheckpointError(f"{path}: a folder, not a checkpoint file{hint}")
     if not path.is_file():
         raise CheckpointError(f"{path}: checkpoint not found")
     # The envelope stays on the CPU (its payload is bytes); version 1 files load as they are.
