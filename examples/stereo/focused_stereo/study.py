@@ -126,11 +126,8 @@ def _paper_loss_runs(gammas: Sequence[float]) -> list[GridRun]:
 
 def _evaluate_seed(seed: int, checkpoints: dict[str, str], cfg: TrainConfig,
                    out_dir: Path) -> dict:
-    cached = out_dir / "metrics.json"
-    if cached.exists():
-        metrics = json.loads(cached.read_text())
-        if all(name in metrics["models"] for name in checkpoints):
-            return metrics
+    # Always evaluated again, never taken from an earlier metrics.json: that file cannot tell
+    # whether a checkpoint was retrained or the test scenes changed (--test-images).
     models = {name: Path(path) for name, path in checkpoints.items()}
     return evaluate(models, build_test_set("flying-shapes", None, cfg),
                     dataset_name="flying-shapes (held-out test scenes)",

@@ -74,6 +74,14 @@ def test_interrupted_study_continues_without_training_again(toy_study):
     assert checkpoint.stat().st_mtime_ns == before
     assert (out / "seed1" / "eval" / "metrics.json").exists()
     assert len(again["runs"]) == 10
+    # More test scenes: every seed is evaluated again on them (seed 0's metrics.json, on 2
+    # scenes, used to be taken as it was).
+    wider = run_study(out, budget="quick", seeds=2, gammas=(0.0, 1.0), jobs=1, iterations=2,
+                      pretrain_iterations=2, test_images=3)
+    for seed in (0, 1):
+        metrics = json.loads((out / f"seed{seed}" / "eval" / "metrics.json").read_text())
+        assert metrics["num_images"] == 3
+    assert wider["budget"]["test_images"] == 3 and len(wider["runs"]) == 10
 
 
 def _runs(epe_focused, epe_baseline, epe_pretrained, ratios):
