@@ -239,7 +239,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     from focused_stereo.evaluation.evaluate import DEFAULT_RESOLUTIONS, evaluate
     from focused_stereo.evaluation.predict import parse_resolution
     from focused_stereo.evaluation.report import format_table
-    from focused_stereo.training.build import build_test_set
+    from focused_stereo.training.build import build_test_set, settings_of_test_set
     from focused_stereo.training.checkpoint import load_model
     from focused_stereo.training.distributed import init_distributed, shutdown_distributed
 
@@ -248,7 +248,24 @@ def _evaluate(args: argparse.Namespace) -> int:
         raise UserError("--ensemble-fraction applies to the ensemble: give --ensemble-with too")
     fraction = {} if args.ensemble_fraction is None else {"ensemble_fraction":
                                                           args.ensemble_fraction}
-    _, cfg = load_model(next(iter(models.values())))
+    # The test set is built from a checkpoint's config (FlyingShapes renders its scenes from
+    # it): every checkpoint must agree on those values, or the results would depend on the
+    # order of --checkpoint.
+    configs = {str(path): load_model(path)[1] for path in models.values()}
+    if args.ensemble_with is not None:
+        configs[args.ensemble_with] = load_model(args.ensemble_with)[1]
+    settings = {path: settings_of_test_set(args.dataset, cfg) for path, cfg in configs.items()}
+    first, *others = settings
+    for other in others:
+        differing = [key for key in settings[first] if settings[first][key] != settings[other][key]]
+        if differing:
+            key = differing[0]
+            raise UserError(
+                f"the test set of {args.dataset} is built from the checkpoints' {key}, on which "
+                f"{first} ({settings[first][key]!r}) and {other} ({settings[other][key]!r}) "
+                "differ; evaluate them separately"
+            )
+    cfg = configs[first]
     dataset = build_test_set(args.dataset, Path(args.root) if args.root else None, cfg)
     if args.resolution is None:
         resolution = DEFAULT_RESOLUTIONS.get(args.dataset)

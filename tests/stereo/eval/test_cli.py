@@ -108,6 +108,28 @@ def test_evaluate_writes_metrics_report_roc_and_panels(runs, tmp_path, capsys):
     assert focused["epe"] == pytest.approx(ev.compute()["epe"], rel=1e-6)
 
 
+def test_evaluate_refuses_checkpoints_whose_test_scenes_differ(runs, tmp_path, capsys):
+    # FlyingShapes renders the test scenes from a checkpoint's config: the first --checkpoint's
+    # used to decide them for all, so a model's EPE changed with the order of the arguments.
+    other = tmp_path / "other"
+    assert _train(other, "loss.name=l1", "data.val_length=4") == 0
+    capsys.readouterr()
+    code = main(["evaluate", "--checkpoint", str(_checkpoint(runs, "baseline")),
+                 "--checkpoint", str(other / "checkpoints" / "last.pt"),
+                 "--dataset", "flying-shapes", "--out", str(tmp_path / "eval"),
+                 "--no-progress", "--device", "cpu"])
+    assert code == 2
+    message = _one_line_error(capsys, "evaluate")
+    assert "built from the checkpoints' data.val_length, on which" in message
+    assert "(3) and " in message and "(4) differ; evaluate them separately" in message
+    assert not (tmp_path / "eval").exists()
+    # a real dataset read as it is does not depend on them: kitti2015 takes both
+    assert main(["evaluate", "--checkpoint", str(_checkpoint(runs, "baseline")),
+                 "--checkpoint", str(other / "checkpoints" / "last.pt"), "--dataset",
+                 "kitti2015", "--out", str(tmp_path / "kitti")]) == 2
+    assert "needs its folder" in _one_line_error(capsys, "evaluate")
+
+
 def test_evaluate_at_another_resolution_scales_disparity_back(runs, tmp_path):
     out = tmp_path / "eval"
     code = main(["evaluate", "--checkpoint", str(_checkpoint(runs, "focused")),

@@ -48,6 +48,7 @@ __all__ = [
     "available_models",
     "available_priors",
     "available_test_sets",
+    "settings_of_test_set",
     "build_dataset",
     "build_loss",
     "build_model",
@@ -185,12 +186,14 @@ class DatasetEntry(NamedTuple):
         test_split: the split :func:`build_test_set` reads.
         needs_root: read from files under a root folder (FlyingShapes renders its scenes).
         trains: False for a dataset that is only tested on.
+        test_settings: the config values its test set is built from, by ``section.key``.
     """
 
     make: DatasetFactory
     test_split: str
     needs_root: bool = True
     trains: bool = True
+    test_settings: Callable[[TrainConfig], dict[str, object]] = lambda cfg: {}
 
 
 def _root(data: DataConfig) -> Path:
@@ -241,12 +244,18 @@ _DATASETS: dict[str, DatasetEntry] = {
         ),
         test_split="test",
         needs_root=False,
+        test_settings=lambda cfg: {
+            "data.size": cfg.data.size, "data.val_length": cfg.data.val_length,
+            "data.max_disparity": cfg.data.max_disparity,
+            "data.difficulty": cfg.data.difficulty, "train.seed": cfg.train.seed,
+        },
     ),
     "flyingthings3d": DatasetEntry(
         lambda data, root, split, transform, seed, validation: FlyingThings3D(
             root, split=split, render_pass=data.render_pass, transform=transform, seed=seed
         ),
         test_split="test",
+        test_settings=lambda cfg: {"data.render_pass": cfg.data.render_pass},
     ),
     "kitti2015": DatasetEntry(
         lambda data, root, split, transform, seed, validation: KITTI2015(
@@ -272,6 +281,19 @@ def available_datasets() -> list[str]:
 def available_test_sets() -> list[str]:
     """The dataset names that :func:`build_test_set` accepts, sorted."""
     return sorted(_DATASETS)
+
+
+def settings_of_test_set(name: str, cfg: TrainConfig) -> dict[str, object]:
+    """The values of ``cfg`` that the test set of dataset ``name`` is built from
+    (:func:`build_test_set`), by ``section.key``; empty for a dataset read as it is.
+
+    Raises:
+        ConfigError: an unknown name.
+    """
+    if name not in _DATASETS:
+        known = ", ".join(available_test_sets())
+        raise ConfigError(f"unknown dataset '{name}'; available: {known}")
+    return _DATASETS[name].test_settings(cfg)
 
 
 def build_test_set(name: str, root: Path | None, cfg: TrainConfig) -> Dataset:
