@@ -110,15 +110,22 @@ def weights_at(schedule: Sequence[tuple[int, Sequence[float]]], step: int) -> li
     return list(current)
 
 
-def rank_weights(weights: Sequence[float], counts: Sequence[float], world_size: int) -> list[float]:
+def rank_weights(
+    weights: Sequence[float], counts: torch.Tensor | Sequence[float], world_size: int
+) -> torch.Tensor:
     """Per-scale weights that turn one process's *summed* loss into its share of the global mean.
 
     With ``n_s`` the valid pixels of scale ``s`` over all ``W`` processes, a process whose summed
     scale losses are ``S_s`` uses ``w_s * W / n_s``: DDP's average of the ``W`` gradients is then
     the gradient of ``sum_s w_s * (sum over processes of S_s) / n_s``, the global-batch mean.
-    A scale without valid pixels contributes 0.
+    A scale without valid pixels contributes 0. A float64 tensor on the counts' device, so that
+    the step needs no wait for the device (``MultiScaleLoss.combine`` takes tensor weights).
     """
-    return [w * world_size / max(n, 1.0) for w, n in zip(weights, counts, strict=True)]
+    counts = torch.as_tensor(counts, dtype=torch.float64)
+    if len(weights) != counts.numel():
+        raise ValueError(f"rank_weights: {len(weights)} weights for {counts.numel()} counts")
+    scheduled = torch.tensor(weights, dtype=torch.float64, device=counts.device)
+    return scheduled * world_size / counts.clamp(min=1.0)
 
 
 class _Log:
@@ -363,18 +370,23 @@ class _Trainer:
         # on; rank_weights turns them into this step's weights (see the module docstring).
         counts = torch.stack([term.mask.sum().to(torch.float64) for term in terms])
         scheduled = weights_at(self.cfg.loss.weight_schedule, self.step)
-        weights = rank_weights(scheduled, all_reduce_sum(counts, ctx).tolist(), world)
-        loss = self.loss_fn.combine(terms, weights)
+        # As tensors on the device, in the terms' dtype as numbers would be: nothing here waits
+        # for the device before backward() is queued.
+        weights = rank_weights(scheduled, all_reduce_sum(counts, ctx), world)
+        loss = self.loss_fn.combine(terms, weights.to(terms[0].loss.dtype))
         # The sum over processes of these per-process losses / W is the global-batch loss; every
-        # process sees the same value, so all stop together on a non-finite one.
-        global_loss = float(all_reduce_sum(loss.detach(), ctx)) / world
+        # process sees the same value, so all stop together on a non-finite one. It is read
+        # after backward() is queued and before the optimizer step, which a non-finite loss
+        # must not reach.
+        summed_loss = all_reduce_sum(loss.detach(), ctx)
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(loss).backward()
+        global_loss = float(summed_loss) / world
         if not math.isfinite(global_loss):
             raise TrainingError(
                 f"non-finite loss ({global_loss}) at step {self.step + 1}; training stopped, "
                 + self._kept()
             )
-        self.optimizer.zero_grad(set_to_none=True)
-        self.scaler.scale(loss).backward()
         max_norm = self.cfg.optim.clip_grad_norm
         if max_norm is not None:
             # Clip the true gradients: undo the fp16 loss scale first (a no-op without scaling).
