@@ -107,6 +107,16 @@ def test_evaluate_writes_metrics_report_roc_and_panels(runs, tmp_path, capsys):
         ev.update(prediction.disparity, disparity[None], valid[None])
     assert focused["epe"] == pytest.approx(ev.compute()["epe"], rel=1e-6)
 
+    # Again into the same folder, the baseline alone: no ROC plot and no panel of the earlier
+    # evaluation stays beside the new report, which shows neither.
+    assert main(["evaluate", "--checkpoint", str(_checkpoint(runs, "baseline")), "--dataset",
+                 "flying-shapes", "--limit", "2", "--panels", "0", "--out", str(out),
+                 "--no-progress", "--device", "cpu"]) == 0
+    assert list(json.loads((out / "metrics.json").read_text())["models"]) == ["baseline (l1)"]
+    assert "roc.png" not in (out / "report.md").read_text()
+    assert not (out / "roc.png").exists()
+    assert not list((out / "panels").glob("*.png"))
+
 
 def test_evaluate_refuses_checkpoints_whose_test_scenes_differ(runs, tmp_path, capsys):
     # FlyingShapes renders the test scenes from a checkpoint's config: the first --checkpoint's

@@ -260,7 +260,7 @@ def evaluate(
                                         lrc=lrc, device=device)
             if staging is not None and len(panels) < num_panels:
                 name = _panel_name(sample, index)
-                save_panel(staging / "panels" / name, reference=sample.left,
+                save_panel(staging / _PANELS / name, reference=sample.left,
                            target=sample.disparity, valid=sample.valid, rows=panel_rows,
                            title=str(sample.meta.get("name", index)))
                 panels.append(f"panels/{name}")
@@ -284,7 +284,21 @@ def _staging_parent(out_dir: Path | None) -> Path:
     return parent
 
 
+# The outputs an evaluation owns in its folder; what the new one does not write goes, so that an
+# earlier run's ROC plot or panels never stand beside a report that does not show them.
+_OUTPUTS = ("metrics.json", "report.md", "roc.png")
+_PANELS = "panels"
+
+
 def _publish(staging: Path, out_dir: Path) -> None:
+    for name in _OUTPUTS:
+        if not (staging / name).exists():
+            (out_dir / name).unlink(missing_ok=True)
+    old_panels = out_dir / _PANELS
+    if old_panels.is_dir():
+        for panel in old_panels.glob("*.png"):
+            if not (staging / _PANELS / panel.name).exists():
+                panel.unlink()
     for source in sorted(staging.rglob("*")):
         if source.is_file():
             target = out_dir / source.relative_to(staging)
