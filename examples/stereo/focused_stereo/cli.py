@@ -439,7 +439,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Evaluate one or more checkpoints on a test set: EPE, 1/3/5 px error and "
                     "D1-all pooled over the valid pixels (D1-bg/fg on KITTI), and for "
                     "confidence models AUC_avr, AUC_opt and ratio (per-image means). Writes "
-                    "metrics.json, report.md, roc.png and panels/ into --out.")
+                    "metrics.json, report.md, roc.png and panels/ into --out, replacing an "
+                    "earlier evaluation's. FlyingShapes renders its test scenes from the "
+                    "checkpoints' data settings, on which they must agree.")
     p.add_argument("--checkpoint", action="append", required=True, metavar="CKPT",
                    help="a checkpoint (repeatable; one table row each)")
     p.add_argument("--name", action="append", metavar="NAME",
