@@ -124,7 +124,11 @@ def rank_weights(
     counts = torch.as_tensor(counts, dtype=torch.float64)
     if len(weights) != counts.numel():
         raise ValueError(f"rank_weights: {len(weights)} weights for {counts.numel()} counts")
-    scheduled = torch.tensor(weights, dtype=torch.float64, device=counts.device)
+    scheduled = torch.tensor(weights, dtype=torch.float64)
+    if counts.device.type == "cuda":
+        # A plain copy to the device would wait for the work queued before it; a pinned one
+        # with non_blocking takes its place in the queue instead.
+        scheduled = scheduled.pin_memory().to(counts.device, non_blocking=True)
     return scheduled * world_size / counts.clamp(min=1.0)
 
 
