@@ -35,7 +35,7 @@ from focused_loss.metrics.regression import (
     absolute_errors,
     bad_key,
     check_thresholds,
-    d1_outliers,
+    d1_rule,
 )
 
 
@@ -442,8 +442,7 @@ class RegressionEvaluator(_SummedState):
         limits = torch.tensor(self.thresholds, dtype=torch.float64, device=error.device)
         bad = (error.unsqueeze(1) > limits.view(1, -1, 1)).sum(2).double()  # [B, T]
         truth = torch.where(valid, target.reshape(valid.shape).double(), 0)  # drops inf
-        d1 = d1_outliers(error, truth, abs_threshold=self.d1_abs,
-                         rel_threshold=self.d1_rel) & valid
+        d1 = d1_rule(error, truth, self.d1_abs, self.d1_rel) & valid
         num_d1 = d1.sum(1).double()
         state["num_pixels"] += count.sum().to(device)
         state["sum_error"] += error.sum().to(device)

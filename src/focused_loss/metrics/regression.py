@@ -85,6 +85,12 @@ def d1_outliers(
                   "error; give invalid pixels a finite value and mask them afterwards)")
     tensor_values(owner, "target", ~target.isnan().any(), "must not be NaN (give invalid pixels "
                   "a finite value and mask them afterwards)")
+    return d1_rule(error, target, abs_threshold, rel_threshold)
+
+
+def d1_rule(error: Tensor, target: Tensor, abs_threshold: float, rel_threshold: float) -> Tensor:
+    """:func:`d1_outliers` of checked arguments, for the evaluator, whose inputs passed
+    :func:`absolute_errors` (no pass over them again, no wait for the device)."""
     return (error > abs_threshold) & (error > rel_threshold * target.abs())
 
 
