@@ -24,7 +24,7 @@ from abc import ABC, abstractmethod
 import torch
 from torch import Tensor
 
-from ._checks import real_parameter
+from ._checks import FLOAT32_MAX, real_parameter
 from ._registry import Registry
 
 __all__ = [
@@ -211,7 +211,7 @@ class BetaPrior(Prior):
         except OverflowError:  # math.lgamma of a huge parameter
             log_z = math.nan
         # Finite in float32, where the loss adds it (full=True).
-        if not abs(log_z) <= torch.finfo(torch.float32).max:
+        if not abs(log_z) <= FLOAT32_MAX:
             raise ValueError(f"BetaPrior: alpha={self.alpha} and beta={self.beta} are too large "
                              "for a finite log normaliser in float32")
 
