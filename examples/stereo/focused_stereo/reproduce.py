@@ -221,6 +221,9 @@ def run_reproduce(
         build_dataset(cfg, "train")
         build_test_set(dataset_name, root, cfg)
     elif preset == "cpu":
+        if root is not None:  # refused now, not by the test set after the training
+            raise UserError(f"--preset cpu trains and tests on FlyingShapes, which it renders: "
+                            f"drop --root {root}")
         budget = CPU_BUDGETS["default"]
         phase = dict(iterations=iterations, test_images=test_images, device=device)
         pretrained, _ = pretrain_baseline(budget.config(pretrain=True, **phase), out_dir / "runs",

@@ -320,6 +320,19 @@ def test_reproduce_paper_needs_data_and_gpu(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
+def test_a_folder_for_a_rendered_dataset_is_refused(runs, tmp_path, capsys):
+    # FlyingShapes reads no folder: a --root meant for another dataset was silently ignored
+    # (after the whole training, for reproduce).
+    assert main(["evaluate", "--checkpoint", str(_checkpoint(runs, "baseline")), "--dataset",
+                 "flying-shapes", "--root", str(tmp_path), "--out", str(tmp_path / "e")]) == 2
+    assert "dataset 'flying-shapes' renders its scenes and reads no folder: drop --root" in \
+        _one_line_error(capsys, "evaluate")
+    assert main(["reproduce", "--preset", "cpu", "--root", str(tmp_path),
+                 "--out", str(tmp_path / "o")]) == 2
+    assert "--preset cpu trains and tests on FlyingShapes" in _one_line_error(capsys, "reproduce")
+    assert not (tmp_path / "o").exists()
+
+
 def test_reproduce_paper_refuses_unpaired_files_before_training(tmp_path, capsys, monkeypatch):
     # Passed the GPU check (faked here), the FlyingThings3D tree used to be read by the class
     # directly: its ValueError left a traceback instead of the one-line dataset error.

@@ -302,7 +302,8 @@ def build_test_set(name: str, root: Path | None, cfg: TrainConfig) -> Dataset:
 
     Raises:
         ConfigError: an unknown name.
-        DatasetError: no root where one is needed, or files the loader rejects.
+        DatasetError: no root where one is needed, a root where none is read, or files the
+            loader rejects.
         FileNotFoundError: a root without the dataset's layout.
     """
     if name not in _DATASETS:
@@ -314,6 +315,9 @@ def build_test_set(name: str, root: Path | None, cfg: TrainConfig) -> Dataset:
             raise DatasetError(f"dataset '{name}' needs its folder: pass --root DIR")
         if not Path(root).is_dir():
             raise DatasetError(f"dataset '{name}': root {root} is not a folder")
+    elif root is not None:  # a folder that would be ignored: the user meant another dataset?
+        raise DatasetError(f"dataset '{name}' renders its scenes and reads no folder: drop "
+                           f"--root {root}")
     try:
         return entry.make(cfg.data, root, entry.test_split, None, cfg.train.seed, True)
     except ValueError as error:  # the loaders' checks of what they found (missing files...)
