@@ -235,11 +235,12 @@ def roc_curve(
     Args:
         confidence: any shape, floating point; higher means more confident. NaN at a valid pixel
             raises, and so does an integer or bool dtype (no cast: see the module docstring).
-        error: floating-point absolute error ``>= 0``, the shape of ``confidence``. Non-finite
-            entries are invalid.
+        error: floating-point absolute error ``>= 0``, the shape of ``confidence``. Without a
+            ``mask`` non-finite entries are invalid; with one they must lie outside it.
         threshold: a pixel is wrong when ``error > threshold`` (the paper uses 1 px).
         densities: strictly increasing values in ``(0, 1]``; default 0.05, 0.10, ..., 1.00.
-        mask: optional bool tensor, the shape of ``confidence``; false entries are invalid.
+        mask: optional bool tensor, the shape of ``confidence``; false entries are invalid,
+            true ones valid.
         ties: ``"average"``, ``"include"`` or ``"sort"``.
 
     Returns:
@@ -249,7 +250,8 @@ def roc_curve(
         TypeError: a wrong dtype (``confidence`` or ``error`` not floating point, ``mask`` not
             bool) or a non-numeric ``threshold`` / ``densities``.
         ValueError: mismatched shapes, an empty input, no valid pixel, NaN confidence or negative
-            error at a valid pixel, or a bad ``threshold``, ``densities`` or ``ties``.
+            error at a valid pixel, a non-finite error where ``mask`` is true, or a bad
+            ``threshold``, ``densities`` or ``ties``.
 
     Example:
         >>> conf = torch.tensor([0.9, 0.8, 0.3, 0.1])

@@ -201,7 +201,8 @@ class ConfidenceEvaluator(_SummedState):
         ``[B, H, W]``, ``[B, 1, H, W]``). ``confidence`` floating point in ``[0, 1]`` (higher =
         more confident; integer dtypes raise ``TypeError``, as in every metric: the logit
         binning needs floats), ``error = |prediction - target|`` floating point, ``>= 0``
-        (non-finite = invalid), ``mask`` bool. Checks and errors as in :func:`roc_curve`,
+        (without a mask, non-finite = invalid; with one, a non-finite error where it is true
+        raises), ``mask`` bool. Checks and errors as in :func:`roc_curve`,
         except that an image without a valid pixel is skipped with a warning.
 
     Example:
