@@ -22,16 +22,19 @@ import shlex
 import sys
 import textwrap
 import warnings
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from importlib import metadata
 from pathlib import Path
-from typing import NoReturn, TypeVar
+from typing import TYPE_CHECKING, NoReturn, TypeVar
 
 import torch
 from tqdm import tqdm
 
 from focused_stereo.errors import UserError
 from focused_stereo.training.distributed import resolve_device
+
+if TYPE_CHECKING:  # the commands import their modules when they run, for a quick --help
+    from focused_stereo.training.config import TrainConfig
 
 __all__ = ["build_parser", "main"]
 
@@ -214,20 +217,16 @@ def _train(args: argparse.Namespace) -> int:
 
 
 # -- evaluate --------------------------------------------------------------------------------
-def _model_names(checkpoints: Sequence[str], names: Sequence[str] | None) -> dict[str, Path]:
+def _model_names(checkpoints: Sequence[str], names: Sequence[str] | None,
+                 configs: Mapping[str, TrainConfig]) -> dict[str, Path]:
     from focused_stereo.evaluation.evaluate import default_name
-    from focused_stereo.training.checkpoint import load_model
 
     if names and len(names) != len(checkpoints):
         raise UserError(f"got {len(names)} --name for {len(checkpoints)} --checkpoint; give one "
                         "name per checkpoint or none")
     models: dict[str, Path] = {}
     for i, checkpoint in enumerate(checkpoints):
-        if names:
-            name = names[i]
-        else:
-            _, cfg = load_model(checkpoint)
-            name = default_name(cfg)
+        name = names[i] if names else default_name(configs[checkpoint])
         base, n = name, 2
         while name in models:  # two runs of one configuration
             name, n = f"{base} ({n})", n + 1
@@ -240,10 +239,13 @@ def _evaluate(args: argparse.Namespace) -> int:
     from focused_stereo.evaluation.predict import parse_resolution
     from focused_stereo.evaluation.report import format_table
     from focused_stereo.training.build import build_test_set, settings_of_test_set
-    from focused_stereo.training.checkpoint import load_model
+    from focused_stereo.training.checkpoint import read_checkpoint
     from focused_stereo.training.distributed import init_distributed, shutdown_distributed
 
-    models = _model_names(args.checkpoint, args.name)
+    # Each checkpoint's config, read once: it names the row and builds the test set.
+    paths = [*args.checkpoint, *([args.ensemble_with] if args.ensemble_with else [])]
+    configs = {path: read_checkpoint(path)["config"] for path in dict.fromkeys(paths)}
+    models = _model_names(args.checkpoint, args.name, configs)
     if args.ensemble_fraction is not None and args.ensemble_with is None:
         raise UserError("--ensemble-fraction applies to the ensemble: give --ensemble-with too")
     fraction = {} if args.ensemble_fraction is None else {"ensemble_fraction":
@@ -251,9 +253,6 @@ def _evaluate(args: argparse.Namespace) -> int:
     # The test set is built from a checkpoint's config (FlyingShapes renders its scenes from
     # it): every checkpoint must agree on those values, or the results would depend on the
     # order of --checkpoint.
-    configs = {str(path): load_model(path)[1] for path in models.values()}
-    if args.ensemble_with is not None:
-        configs[args.ensemble_with] = load_model(args.ensemble_with)[1]
     settings = {path: settings_of_test_set(args.dataset, cfg) for path, cfg in configs.items()}
     first, *others = settings
     for other in others:
