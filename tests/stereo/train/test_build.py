@@ -36,7 +36,6 @@ def test_registries_list_their_names():
         ("loss.name=l1 loss.prior=gauss", "loss.prior", build_loss),
         ("model.name=raft", "model.name", build_model),
         ("data.dataset=sintel", "data.dataset", lambda cfg: build_dataset(cfg, "train")),
-        ("data.difficulty=brutal", "data.difficulty", lambda cfg: build_dataset(cfg, "train")),
     ],
 )
 def test_unknown_names_list_the_available_ones(tiny_config, override, key, build):

@@ -89,6 +89,11 @@ def test_overrides_are_coerced_to_the_field_types():
          "must be finite in float32"),
         ("loss.gamma=1e39", "config key loss.gamma: PowerPrior: gamma must be finite in float32"),
         ("loss.gamma={a: 1, a: 2}", "line 1: key 'a' is given twice"),
+        # cpu-small trains on flying-shapes: the FlyingThings3D key is checked all the same
+        ("data.render_pass=dirty", "config key 'data.render_pass' must be 'clean' or 'final'"),
+        (("data.dataset=flyingthings3d", "data.difficulty=brutal"), "config key 'data.difficulty' "
+         "must be a level in [0, 1] or one of easy, medium, hard, got 'brutal'"),
+        ("data.difficulty=1.5", "config key 'data.difficulty' must be a level in [0, 1]"),
         ("train.device=tpu", "config key 'train.device' must be"),
         ("train.device=cuda:x", "config key 'train.device' must be"),
         ("train.seed=1234567890123456789012345", "config key 'train.seed' must be in [0, 2**63"),
@@ -102,7 +107,8 @@ def test_overrides_are_coerced_to_the_field_types():
 )
 def test_bad_overrides_name_the_key(override, fragment):
     with pytest.raises(ConfigError, match=None) as info:
-        load_config("cpu-small", overrides=[override])
+        overrides = [override] if isinstance(override, str) else list(override)
+        load_config("cpu-small", overrides=overrides)
     assert fragment in str(info.value)
     assert "\n" not in str(info.value)
     assert isinstance(info.value, UserError)

@@ -252,6 +252,8 @@ class FlyingThings3D(StereoDataset):
     """
 
     stream = 2
+    #: The published render passes, the values of ``render_pass``.
+    render_passes: ClassVar[tuple[str, ...]] = ("clean", "final")
     layout = """\
 frames_cleanpass/ (or frames_finalpass/)
   TRAIN/ TEST/
@@ -272,7 +274,7 @@ disparity/
         seed: int = 0,
     ) -> None:
         self.split = _choice("split", split, ("train", "test"))
-        self.render_pass = _choice("render_pass", render_pass, ("clean", "final"))
+        self.render_pass = _choice("render_pass", render_pass, self.render_passes)
         super().__init__(root, transform=transform, seed=seed)
 
     def index(self) -> list[PairFiles]:

@@ -36,10 +36,10 @@ from focused_stereo.data.datasets import (
     StereoDataset,
     StereoSample,
 )
-from focused_stereo.data.flying_shapes import FlyingShapes, available_difficulties
+from focused_stereo.data.flying_shapes import FlyingShapes
 from focused_stereo.errors import ConfigError, DatasetError, read_sample
 from focused_stereo.models import DispFullNet
-from focused_stereo.training.config import DataConfig, LossConfig, TrainConfig
+from focused_stereo.training.config import DataConfig, LossConfig, TrainConfig, parse_difficulty
 
 __all__ = [
     "NUM_SCALES",
@@ -202,29 +202,6 @@ def _root(data: DataConfig) -> Path:
             f"dataset '{data.dataset}' needs a folder: set data.root (e.g. --set data.root=DIR)"
         )
     return Path(data.root)
-
-
-def parse_difficulty(text: str) -> str | float:
-    """``data.difficulty`` (a preset name or a level in [0, 1], kept as text by the config) as
-    :class:`~focused_stereo.data.flying_shapes.FlyingShapes` takes it.
-
-    Training and evaluation both build FlyingShapes from a config; one parser keeps them agreeing.
-
-    Raises:
-        ConfigError: neither a preset name nor a number in [0, 1].
-    """
-    if text in available_difficulties():
-        return text
-    try:
-        level = float(text)
-    except ValueError:
-        level = -1.0
-    if not 0.0 <= level <= 1.0:
-        raise ConfigError(
-            f"config key 'data.difficulty' must be a level in [0, 1] or one of "
-            f"{', '.join(available_difficulties())}, got {text!r}"
-        )
-    return level
 
 
 # The one registry of datasets. A test set is the test split of the same entry: FlyingShapes

@@ -38,6 +38,8 @@ import yaml
 
 from focused_loss import BetaPrior, FocusedL1, LinearVariance, PowerPrior
 from focused_loss.functional import DEFAULT_LOGIT_PENALTY
+from focused_stereo.data.datasets import FlyingThings3D
+from focused_stereo.data.flying_shapes import available_difficulties
 from focused_stereo.errors import ConfigError
 from focused_stereo.training.distributed import is_device_name
 
@@ -54,6 +56,7 @@ __all__ = [
     "config_to_dict",
     "config_to_yaml",
     "load_config",
+    "parse_difficulty",
     "preset_path",
     "save_config",
     "updated_config",
@@ -601,6 +604,30 @@ def _check(condition: bool, key: str, requirement: str, value: Any) -> None:
         raise ConfigError(f"config key '{key}' must be {requirement}, got {value!r}")
 
 
+def parse_difficulty(text: str) -> str | float:
+    """``data.difficulty`` (a preset name or a level in [0, 1], kept as text by the config) as
+    :class:`~focused_stereo.data.flying_shapes.FlyingShapes` takes it.
+
+    Loading a config checks the key with it, and training and evaluation both build FlyingShapes
+    through it; one parser keeps them agreeing.
+
+    Raises:
+        ConfigError: neither a preset name nor a number in [0, 1].
+    """
+    if text in available_difficulties():
+        return text
+    try:
+        level = float(text)
+    except ValueError:
+        level = -1.0
+    if not 0.0 <= level <= 1.0:
+        raise ConfigError(
+            f"config key 'data.difficulty' must be a level in [0, 1] or one of "
+            f"{', '.join(available_difficulties())}, got {text!r}"
+        )
+    return level
+
+
 def _validate(cfg: TrainConfig) -> None:
     """Range checks that do not need the registries (names are checked when building)."""
     data, loss, optim, run = cfg.data, cfg.loss, cfg.optim, cfg.train
@@ -620,6 +647,13 @@ def _validate(cfg: TrainConfig) -> None:
     _check(data.length > 0, "data.length", "> 0", data.length)
     _check(data.val_length > 0, "data.val_length", "> 0", data.val_length)
     _check(data.max_disparity > 0, "data.max_disparity", "> 0", data.max_disparity)
+    # A dataset's own keys are checked whichever dataset the config names: a run on another
+    # dataset ignores them, but evaluation, a continued study or the next edit of data.dataset
+    # reads them.
+    parse_difficulty(data.difficulty)
+    passes = FlyingThings3D.render_passes
+    _check(data.render_pass in passes, "data.render_pass",
+           " or ".join(map(repr, passes)), data.render_pass)
     _check(cfg.model.width > 0, "model.width", "> 0", cfg.model.width)
     _check(
         cfg.model.max_displacement >= 0,
