@@ -416,7 +416,11 @@ def test_ause_is_never_negative():
 
 @pytest.mark.parametrize(("eps", "low", "high"),
                          [(0.05, 1.017, 1.0172), (0.1, 1.0085, 1.0087), (0.3, 1.002, 1.0031),
-                          (0.5, 1.002, 1.0031), (0.9, 1.002, 1.0031), (1.0, 1.0526, 1.0527)])
+                          (0.5, 1.002, 1.0031), (0.9, 1.002, 1.0031), (1.0, 1.0526, 1.0527),
+                          # 1 - eps between two grid densities: below 1
+                          (0.325, 0.995, 0.9952), (0.525, 0.998, 0.9982),
+                          # the kink in the grid's last interval
+                          (0.01, 0.2006, 0.2008)])
 def test_the_documented_closed_form_ratio_of_an_oracle(eps, low, high):
     # docs/evaluation.rst and the ConfidenceEvaluator docstring quote these values
     assert low <= float(optimal_auc(eps) / oracle_auc(eps)) <= high

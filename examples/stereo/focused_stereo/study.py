@@ -14,7 +14,8 @@ Student t interval over seeds. Each claim gets a verdict: "holds" when the inter
 claimed side of 0, "does not hold" when it lies on the other side, "undecided" when it contains 0.
 
 Every run goes into ``out/seed<S>/<model>``; an interrupted study continues where it stopped
-(finished runs are resumed, which trains no further, and finished evaluations are reused).
+(finished runs are resumed, which trains no further). Every seed is evaluated again, so that the
+report always follows the current test settings and code.
 Independent runs go side by side in ``jobs`` processes of one PyTorch thread each.
 """
 

@@ -375,8 +375,9 @@ def oracle_auc(error_rate, densities=None, *, convention: AucConvention = "densi
     points and convention as an achieved AUC, so that an oracle's ratio is exactly 1 (up to the
     rounding of ``p N`` to whole pixels). :func:`optimal_auc` is the paper's closed form over
     :math:`[0, 1]`, which differs from an oracle's grid AUC: scored against it, an oracle's
-    ratio would be 1.017 at :math:`\epsilon = 0.05`, 1.002-1.003 for :math:`\epsilon` in
-    :math:`[0.3, 0.9]` and 1.053 at :math:`\epsilon = 1` on the paper's grid.
+    ratio would be 1.017 at :math:`\epsilon = 0.05`, 0.995-1.003 for :math:`\epsilon` in
+    :math:`[0.3, 0.9]`, 1.053 at :math:`\epsilon = 1` and 0.20 at :math:`\epsilon = 0.01` on the
+    paper's grid (see :doc:`/evaluation`).
 
     Args:
         error_rate: full-density error rate(s) in ``[0, 1]``, float or floating-point tensor.

@@ -2,7 +2,10 @@
 # focused L1 loss, Adam (0.9, 0.999), batch 8, lr 5e-5 halved at 50k / 100k / 150k iterations,
 # stopped at 170k, random 768x384 crops, tested at 960x576, k = 4, a = 5. The paper fine-tuned
 # pretrained DispFullNet weights; none are published, so this trains from scratch (or set
-# train.init_from to a checkpoint). Sizes are [height, width].
+# train.init_from to a checkpoint). Two keys keep this package's defaults instead of the paper's,
+# for the reasons in the docs (stereo example, reproduction study): model.confidence_hidden and
+# loss.logit_penalty; set both to 0 for the paper's network and loss exactly. Sizes are
+# [height, width].
 #   focused-stereo train --config paper-flyingthings3d --set data.root=/data/FlyingThings3D \
 #       --set loss.gamma=0.0       # the ablation: gamma in {0, 0.5, 1, 2, 5}; loss.name=l1 for the baseline
 # With torchrun, train.batch_size is per process: use 8 / nproc_per_node to keep the paper's batch.
@@ -20,12 +23,14 @@ model:
   name: dispfullnet
   width: 1.0
   max_displacement: 40
+  confidence_hidden: 32     # the paper: 0, one convolution per head (it ranked errors worse here)
 loss:
   name: focused-l1
   prior: power
   gamma: 1.0
   k: 4.0
   a: 5.0
+  logit_penalty: 0.003      # the paper: 0, its loss exactly (its confidence can saturate)
   # Not published for CRL; a DispNet-style shift of the weight from coarse to fine scales.
   weight_schedule:
     - [0, [0.32, 0.16, 0.08, 0.04, 0.02, 0.01, 0.005]]
