@@ -20,7 +20,7 @@ from focused_loss.metrics import (
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 SCALARS = ("auc_avr", "auc_opt", "auc_opt_pooled", "auc_opt_closed_form", "ratio",
            "ratio_pooled", "ratio_closed_form", "error_rate", "error_rate_mean", "auc_pooled",
-           "saturated")
+           "saturated", "auc_random")
 
 
 def images(seed, count=6, size=(24, 32), device="cpu"):
@@ -28,6 +28,7 @@ def images(seed, count=6, size=(24, 32), device="cpu"):
     g = torch.Generator().manual_seed(seed)
     logits = torch.randn(count, 1, *size, generator=g) * 4
     logits[:, :, :4] = 30.0  # sigmoid saturates to exactly 1.0
+    logits[:, :, 4:6] = -110.0  # and to exactly 0.0
     conf = torch.sigmoid(logits)
     error = torch.rand(count, 1, *size, generator=g) * 2.5 * (1.3 - conf)
     error[0, 0, 0, :5] = float("inf")  # unknown ground truth, which the mask leaves out
@@ -67,14 +68,39 @@ def test_accumulated_equals_per_image_exact(device, convention):
     assert result["ratio_closed_form"] == pytest.approx(np.mean(opts) / np.mean(aucs), abs=1e-12)
     assert result["error_rate"] == pytest.approx(pooled, abs=1e-12)
     assert result["error_rate_mean"] == pytest.approx(np.mean(eps), abs=1e-12)
+    width = 0.95 if convention == "densities" else 1.0  # the grid 0.05, ..., 1
+    assert result["auc_random"] == pytest.approx(width * np.mean(eps), abs=1e-12)
     assert result["auc_opt_pooled"] == pytest.approx(
         oracle_auc(pooled, convention=convention), abs=1e-12)
+    assert result["ratio_pooled"] == pytest.approx(
+        oracle_auc(pooled, convention=convention) / np.mean(aucs), abs=1e-12)
+    assert result["auc_pooled"] == pytest.approx(
+        float(auc(torch.tensor(result["roc"], dtype=torch.float64), convention=convention)),
+        abs=1e-12)
+    assert not np.allclose(result["auc_pooled"], result["auc_avr"])  # a pooled curve, not a mean
+    at_zero, at_one = (conf == 0) & pooled_valid, (conf == 1) & pooled_valid
+    assert at_zero.any() and at_one.any()  # the blocks of logits at -110 and 30
     assert result["saturated"] == pytest.approx(
-        float(((conf == 1) & pooled_valid).sum()) / int(pooled_valid.sum()), abs=1e-12)
-    assert result["saturated"] > 0  # the block of logits at 30
+        float((at_zero | at_one).sum()) / int(pooled_valid.sum()), abs=1e-12)
     assert result["num_images"] == len(conf)
     assert result["num_pixels"] == int(pooled_valid.sum())
     assert result["densities"] == pytest.approx([k / 20 for k in range(1, 21)])
+
+
+@pytest.mark.parametrize("convention", ["densities", "from_zero"])
+@pytest.mark.parametrize("densities", [None, [0.1, 0.5, 1.0]])
+def test_an_uninformative_confidence_scores_auc_random(convention, densities):
+    # A constant confidence ties every pixel: each image's curve is flat at its error rate.
+    _, error, mask = images(2)
+    ev = ConfidenceEvaluator(threshold=1.0, convention=convention, densities=densities)
+    ev.update(torch.full_like(error, 0.5), error, mask=mask)
+    result = ev.compute()
+    assert result["auc_avr"] == pytest.approx(result["auc_random"], rel=1e-6)
+    # the pooled curve is flat too, at the pooled error rate
+    width = 1.0 if convention == "from_zero" else 0.95 if densities is None else 0.9
+    assert result["auc_pooled"] == pytest.approx(width * result["error_rate"], rel=1e-6)
+    if convention == "densities":  # the grid leaves out [0, 0.05) or [0, 0.1): not the rate
+        assert result["auc_random"] < result["error_rate_mean"]
 
 
 def test_image_by_image_batch_and_order_give_the_same_state():

@@ -174,13 +174,17 @@ class ConfidenceEvaluator(_SummedState):
       AUC of the oracle on the same density grid; ``"ratio"``: ``auc_opt / auc_avr`` (the
       paper's ratio, at most 1, exactly 1 for an oracle);
     - ``"auc_opt_closed_form"`` / ``"ratio_closed_form"``: the same with the paper's closed form
-      :func:`optimal_auc` over ``[0, 1]`` (the values its tables print; an oracle's ratio comes
-      out above 1, by 1.7 % at an error rate of 0.05 and 0.2-0.3 % between 0.3 and 0.9, since
-      the grid's trapezoids differ from the integral);
+      :func:`optimal_auc` over ``[0, 1]`` (the values its tables print; an oracle's ratio is not
+      1 but 1.017 at an error rate of 0.05, 0.995-1.003 between 0.3 and 0.9 and 0.20 at 0.01,
+      since the grid's trapezoids differ from the integral; see :func:`oracle_auc`);
     - ``"auc_opt_pooled"`` / ``"ratio_pooled"``: with :func:`oracle_auc` at the pooled error
       rate;
     - ``"error_rate"``: pooled full-density error rate; ``"error_rate_mean"``: its per-image
       mean;
+    - ``"auc_random"``: the AUC_avr of a confidence that carries no information (a constant, or
+      in expectation a random one), the value a useful confidence must stay below: every image's
+      curve is then flat at its error rate, so this is ``error_rate_mean`` times the AUC of a
+      curve flat at 1 on the grid (0.95 on the paper's grid and convention, 1 from zero);
     - ``"saturated"``: share of valid pixels whose confidence is exactly 0 or 1 (a saturated
       sigmoid, whose ties no ranking can break);
     - ``"densities"``, ``"roc"`` (whole-dataset binned curve), ``"roc_bound"``,
@@ -331,6 +335,9 @@ class ConfidenceEvaluator(_SummedState):
         auc_opt_pooled = oracle_auc(min(max(error_rate, 0.0), 1.0), self.densities,
                                     convention=self.convention)
         auc_opt_closed_form = float(state["sum_auc_opt_closed_form"]) / num_images
+        error_rate_mean = float(state["sum_error_rate"]) / num_images
+        flat = torch.ones_like(self.densities, dtype=torch.float64)
+        grid_width = float(auc(flat, self.densities, convention=self.convention))
         curve, bound = self.binned_curve()
         return {
             "auc_avr": auc_avr,
@@ -341,7 +348,8 @@ class ConfidenceEvaluator(_SummedState):
             "ratio_closed_form": auc_opt_closed_form / auc_avr if auc_avr > 0 else 1.0,
             "ratio_pooled": auc_opt_pooled / auc_avr if auc_avr > 0 else 1.0,
             "error_rate": error_rate,
-            "error_rate_mean": float(state["sum_error_rate"]) / num_images,
+            "error_rate_mean": error_rate_mean,
+            "auc_random": grid_width * error_rate_mean,
             "saturated": float(state["num_saturated"]) / float(state["num_pixels"]),
             "densities": self.densities.tolist(),
             "roc": curve.tolist(),

@@ -6,7 +6,14 @@ import pytest
 import torch
 from focused_stereo.data.datasets import StereoSample
 from focused_stereo.data.flying_shapes import FlyingShapes
-from focused_stereo.evaluation.evaluate import _metrics, _region_masks, _Row, _update, evaluate
+from focused_stereo.evaluation.evaluate import (
+    _metrics,
+    _region_masks,
+    _region_metrics,
+    _Row,
+    _update,
+    evaluate,
+)
 from focused_stereo.evaluation.report import _COLUMNS, _KITTI_COLUMNS
 
 from focused_loss.metrics import RegressionEvaluator, bad_key, regression_metrics
@@ -84,6 +91,20 @@ def test_region_masks_split_the_valid_pixels_into_disjoint_kinds():
     assert torch.equal(masks[1], sample.meta["textureless"][None] & valid & ~masks[0])
 
 
+def test_region_metrics_by_hand():
+    # rows occluded, textureless, ordinary; columns pixels, summed error, summed confidence
+    sums = torch.tensor([[10.0, 5.0, 2.0], [10.0, 10.0, 3.0], [20.0, 4.0, 16.0]],
+                        dtype=torch.float64)
+    regions = _region_metrics(sums, has_confidence=True)
+    assert regions["occluded"] == {"pixels": 10, "epe": 0.5, "mean_confidence": 0.2}
+    assert regions["ordinary"] == {"pixels": 20, "epe": 0.2, "mean_confidence": 0.8}
+    # hard pixels (occluded or textureless): confidence 5 / 20, against 16 / 20 for the others
+    assert regions["hard_over_ordinary_confidence"] == pytest.approx(0.25 / 0.8)
+    without = _region_metrics(sums, has_confidence=False)
+    assert without["textureless"] == {"pixels": 10, "epe": 1.0, "mean_confidence": None}
+    assert without["hard_over_ordinary_confidence"] is None
+
+
 def _stub_evaluation(stub_checkpoints, target, disparity, confidence, **kwargs):
     """evaluate() of one image and one confidence model that predicts ``disparity``."""
     stub_checkpoints({"m.pt": (disparity, confidence)})
@@ -120,3 +141,11 @@ def test_roc_threshold_decides_which_pixels_are_wrong(stub_checkpoints, threshol
     assert entry["bad1"] == pytest.approx(44 / 80) and entry["bad3"] == pytest.approx(20 / 80)
     assert entry["error_rate"] == pytest.approx(entry[bad])
     assert entry["roc"]["error_rate"][-1] == pytest.approx(entry[bad])  # density 1
+
+
+def test_auc_random_is_what_an_uninformative_confidence_scores(stub_checkpoints):
+    target, disparity, _ = _errors_and_confidence()
+    entry = _stub_evaluation(stub_checkpoints, target, disparity, torch.full_like(target, 0.5))
+    # every pixel tied: the curve is flat at 44 / 80 over the grid 0.05, ..., 1 (width 0.95)
+    assert entry["auc_avr"] == pytest.approx(0.95 * 44 / 80)
+    assert entry["auc_random"] == pytest.approx(entry["auc_avr"])

@@ -114,6 +114,13 @@ def test_summary_intervals_and_verdicts_by_hand():
     assert verdicts["focused_improves_epe"]["paper"]["focused γ=0"] == "undecided"  # all 0
     assert verdicts["gamma0_best_confidence"]["verdict"] == "holds"
     assert verdicts["ensemble_beats_both_members"]["verdict"] == "holds"
+    # AUC_avr 0.3 < 0.5, ratios >= LRC's 0.5, top-5 % error rate 0.1 < 0.5
+    assert verdicts["confidence_ranks_errors"]["focused γ=0"] == {
+        "auc_below_random": True, "ratio_at_least_lrc": True, "top5_below_full_density": True}
+    backwards = _runs([2.0, 2.2, 2.1], [2.1, 2.31, 2.19], [2.0, 2.2, 2.1], {1.0: [0.6, 0.4, 0.62]})
+    backwards[-1].update(auc_avr=0.55, top5_error_rate=0.7)  # seed 2 ranks errors backwards
+    assert summarize(backwards)["verdicts"]["confidence_ranks_errors"]["focused γ=1"] == {
+        "auc_below_random": False, "ratio_at_least_lrc": False, "top5_below_full_density": False}
     worse = summarize(_runs([2.5, 2.6, 2.55], [2.1, 2.25, 2.3], [2.0, 2.2, 2.1],
                             {0.0: [0.5, 0.52, 0.51], 1.0: [0.6, 0.61, 0.62]}))
     assert worse["verdicts"]["focused_improves_epe"]["paper"]["focused γ=0"] == "does not hold"

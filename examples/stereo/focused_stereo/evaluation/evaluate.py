@@ -447,9 +447,8 @@ def _metrics(rows: dict[str, _Row], *, dataset_name: str, resolution: tuple[int,
             "per_image": per_image,
         })
         if confidence:
-            # An uninformative confidence ranks pixels at random: its expected per-image AUC is
-            # the image's error rate, so this mean is the AUC_avr to beat.
-            entry["auc_random"] = confidence["error_rate_mean"]
+            # The AUC_avr to beat: that of a confidence that carries no information.
+            entry["auc_random"] = confidence["auc_random"]
             entry["auc_opt_pooled"] = confidence["auc_opt_pooled"]
             entry["error_rate"] = confidence["error_rate"]
             entry["roc"] = {"densities": list(confidence["densities"]),

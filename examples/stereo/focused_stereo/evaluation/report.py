@@ -98,8 +98,8 @@ def write_report(
             f"mean of per-image AUCs of the confidence ROC with theta = "
             f"{conventions.get('roc_threshold', '?')} px, AUC_opt the mean of per-image optimal "
             f"AUCs and ratio = AUC_opt / AUC_avr (higher is better, at most 1); a confidence "
-            f"that carries no information has AUC_avr = the mean per-image error rate "
-            f"(`auc_random` in metrics.json). "
+            f"that carries no information has AUC_avr = the mean per-image error rate times the "
+            f"grid's width, 0.95 (`auc_random` in metrics.json). "
             f"D1: |d - d_gt| > 3 px and > 5 % of d_gt."
         )
         lines.append("")
