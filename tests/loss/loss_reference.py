@@ -8,8 +8,28 @@ import torch
 import torch.nn.functional as F
 
 from focused_loss.functional import DEFAULT_LOGIT_PENALTY
-from focused_loss.priors import Prior
-from focused_loss.variance import VarianceMap
+from focused_loss.priors import BetaPrior, PowerPrior, Prior, UniformPrior
+from focused_loss.variance import ExponentialVariance, LinearVariance, VarianceMap
+
+
+def formula_scale(variance: VarianceMap, c: torch.Tensor) -> torch.Tensor:
+    """b(c) of a built-in map written from its formula, not through the map's own code."""
+    if isinstance(variance, LinearVariance):
+        return variance.a - variance.k * c
+    if isinstance(variance, ExponentialVariance):
+        return variance.b_max * (variance.b_min / variance.b_max) ** c
+    raise TypeError(f"no formula for {variance!r}")
+
+
+def formula_prior(prior: Prior) -> torch.distributions.Beta:
+    """A built-in prior as the torch.distributions density it is: c^gamma is Beta(gamma + 1, 1)."""
+    if isinstance(prior, BetaPrior):
+        return torch.distributions.Beta(prior.alpha, prior.beta)
+    if isinstance(prior, PowerPrior):
+        return torch.distributions.Beta(prior.gamma + 1.0, 1.0)
+    if isinstance(prior, UniformPrior):
+        return torch.distributions.Beta(1.0, 1.0)
+    raise TypeError(f"no density for {prior!r}")
 
 
 class ConstantVariance(VarianceMap):

@@ -9,7 +9,13 @@ import torch
 import torch.nn.functional as F
 from hypothesis import given
 from hypothesis import strategies as st
-from loss_reference import ConstantVariance, SquarePrior, reference_loss
+from loss_reference import (
+    ConstantVariance,
+    SquarePrior,
+    formula_prior,
+    formula_scale,
+    reference_loss,
+)
 from torch import nn
 
 import focused_loss.functional as FF
@@ -288,33 +294,49 @@ def test_reduces_to_l1_and_half_mse(seed):
                                0.5 * F.mse_loss(pred, target))
 
 
+def _confidence_input(from_logits: bool, logits):
+    """The loss's confidence keyword for ``logits`` given as logits or as probabilities."""
+    return {"logits": logits} if from_logits else {"confidence": torch.sigmoid(logits)}
+
+
+# b and the prior's density come from their formulas (formula_scale, formula_prior), not from the
+# library's maps and priors, so that these tests check each part's math as well as the loss's.
 @given(
     st.integers(0, 2**31 - 1),
-    st.sampled_from([PowerPrior(0.0), PowerPrior(1.0), PowerPrior(3.0), BetaPrior(2.0, 5.0)]),
+    st.sampled_from([PowerPrior(0.0), PowerPrior(1.0), PowerPrior(3.0), BetaPrior(2.0, 5.0),
+                     UniformPrior()]),
     st.sampled_from(MAPS),
+    st.booleans(),
 )
-def test_full_l1_is_laplace_nll_plus_prior(seed, prior, vmap):
+def test_full_l1_is_laplace_nll_plus_prior(seed, prior, vmap, from_logits):
     pred, target, logits, _ = _inputs(shape=(4, 3), seed=seed)
     c = torch.sigmoid(logits)
-    b = vmap(c)
-    got = FF.focused_l1_loss(pred, target, logits=logits, variance=vmap, prior=prior, full=True,
-                             reduction="none", logit_penalty=0.0)
-    prior_dist = (torch.distributions.Beta(prior.alpha, prior.beta) if isinstance(prior, BetaPrior)
-                  else torch.distributions.Beta(prior.gamma + 1.0, 1.0))
-    want = -torch.distributions.Laplace(pred, b).log_prob(target) - prior_dist.log_prob(c)
+    got = FF.focused_l1_loss(pred, target, **_confidence_input(from_logits, logits), variance=vmap,
+                             prior=prior, full=True, reduction="none", logit_penalty=0.0)
+    b = formula_scale(vmap, c)
+    want = -torch.distributions.Laplace(pred, b).log_prob(target) - formula_prior(prior).log_prob(c)
     torch.testing.assert_close(got, want)
 
 
-@given(st.integers(0, 2**31 - 1), st.sampled_from(MAPS))
-def test_full_l2_is_gaussian_nll_plus_prior(seed, vmap):
+@given(st.integers(0, 2**31 - 1), st.sampled_from(MAPS), st.booleans())
+def test_full_l2_is_gaussian_nll_plus_prior(seed, vmap, from_logits):
     pred, target, logits, _ = _inputs(shape=(4, 3), seed=seed)
     c = torch.sigmoid(logits)
     prior = PowerPrior(2.0)
-    got = FF.focused_l2_loss(pred, target, logits=logits, variance=vmap, prior=prior, full=True,
-                             reduction="none", logit_penalty=0.0)
-    gauss = nn.GaussianNLLLoss(full=True, eps=0.0, reduction="none")(pred, target, vmap(c) ** 2)
+    got = FF.focused_l2_loss(pred, target, **_confidence_input(from_logits, logits), variance=vmap,
+                             prior=prior, full=True, reduction="none", logit_penalty=0.0)
+    gauss = nn.GaussianNLLLoss(full=True, eps=0.0, reduction="none")(
+        pred, target, formula_scale(vmap, c) ** 2)
     want = gauss - torch.distributions.Beta(3.0, 1.0).log_prob(c)
     torch.testing.assert_close(got, want)
+
+
+def test_the_maps_known_values():
+    c = torch.tensor([0.0, 0.5, 1.0], dtype=torch.float64)
+    torch.testing.assert_close(ExponentialVariance(b_min=1.0, b_max=4.0)(c),
+                               torch.tensor([4.0, 2.0, 1.0], dtype=torch.float64))
+    torch.testing.assert_close(LinearVariance(k=4.0, a=5.0)(c),
+                               torch.tensor([5.0, 3.0, 1.0], dtype=torch.float64))
 
 
 @given(

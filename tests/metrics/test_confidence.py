@@ -199,6 +199,20 @@ def test_auc_ratio():
     torch.testing.assert_close(got, torch.tensor([0.25, 1.0], dtype=torch.float64))
 
 
+@pytest.mark.parametrize(("optimal", "achieved", "fragment"), [
+    (0.0478, 0.0106, "the optimal AUC cannot exceed the achieved one"),  # swapped
+    (torch.tensor([0.01, 0.05]), torch.tensor([0.04, 0.04]), "cannot exceed"),  # one of them
+    (-0.1, 0.2, "AUCs must be >= 0"),
+    (0.1, -0.2, "AUCs must be >= 0"),
+    (float("nan"), 0.2, "AUCs must be finite"),
+    (0.1, float("inf"), "AUCs must be finite"),
+    (torch.zeros(2), torch.ones(3), "do not broadcast"),
+])
+def test_auc_ratio_refuses_impossible_aucs(optimal, achieved, fragment):
+    with pytest.raises(ValueError, match=fragment):
+        auc_ratio(optimal, achieved)
+
+
 def test_sparsification_matches_naive_reference(reference):
     conf, error, mask = tied_data(7)
     grid = default_fractions().tolist()

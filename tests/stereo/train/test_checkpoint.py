@@ -1,5 +1,6 @@
 """Checkpoints: atomic writes, checksums, one-line errors for bad files, model loading, RNG."""
 
+import errno
 import io
 import os
 import random
@@ -47,13 +48,23 @@ def test_atomic_save_replaces_the_file_and_leaves_no_temporary(tmp_path):
     assert [p.name for p in path.parent.iterdir()] == ["state.pt"]
 
 
-def test_failed_save_keeps_the_previous_file(tmp_path):
+def test_failed_save_keeps_the_previous_file(tmp_path, monkeypatch):
     path = tmp_path / "state.pt"
     atomic_save({"a": torch.ones(2)}, path)
-    with pytest.raises(Exception):  # noqa: B017 - pickling a lambda fails inside torch.save
-        atomic_save({"a": lambda: None}, path)
+    real_save = torch.save
+
+    def disk_fills_mid_write(obj, file, *args, **kwargs):
+        if isinstance(file, io.BytesIO):  # the payload, in memory
+            return real_save(obj, file, *args, **kwargs)
+        file.write(b"the first bytes of the envelope")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(torch, "save", disk_fills_mid_write)
+    with pytest.raises(OSError, match="No space left"):
+        atomic_save({"a": torch.zeros(2)}, path)
+    monkeypatch.undo()
     assert torch.equal(_payload(path)["a"], torch.ones(2))
-    assert [p.name for p in tmp_path.iterdir()] == ["state.pt"]
+    assert [p.name for p in tmp_path.iterdir()] == ["state.pt"]  # no temporary left either
 
 
 def _one_line(error: Exception) -> str:
