@@ -235,6 +235,8 @@ def _model_names(checkpoints: Sequence[str], names: Sequence[str] | None,
 
 
 def _evaluate(args: argparse.Namespace) -> int:
+    from torch.utils.data import Subset
+
     from focused_stereo.evaluation.evaluate import DEFAULT_RESOLUTIONS, evaluate
     from focused_stereo.evaluation.predict import parse_resolution
     from focused_stereo.evaluation.report import format_table
@@ -265,7 +267,14 @@ def _evaluate(args: argparse.Namespace) -> int:
                 "differ; evaluate them separately"
             )
     cfg = configs[first]
-    dataset = build_test_set(args.dataset, Path(args.root) if args.root else None, cfg)
+    dataset = build_test_set(args.dataset, Path(args.root) if args.root else None, cfg,
+                             trained_by=list(configs.values()))
+    notes: tuple[str, ...] = ()
+    if isinstance(dataset, Subset):  # pairs that some checkpoint trained on are left out
+        held_out = (f"Test pairs {dataset.indices[0]}-{dataset.indices[-1]} of "
+                    f"{len(dataset.dataset)}: those no checkpoint trained on.")
+        logger.info("%s", held_out)
+        notes = (held_out,)
     if args.resolution is None:
         resolution = DEFAULT_RESOLUTIONS.get(args.dataset)
     elif args.resolution == "native":
@@ -279,7 +288,7 @@ def _evaluate(args: argparse.Namespace) -> int:
             threshold=args.roc_threshold, ensemble_with=args.ensemble_with, **fraction,
             lrc=args.lrc, limit=args.limit,
             device=ctx.device, out_dir=Path(args.out), num_panels=args.panels,
-            title=f"Evaluation on {args.dataset}", progress=_progress(args),
+            title=f"Evaluation on {args.dataset}", notes=notes, progress=_progress(args),
         )
     finally:
         shutdown_distributed(ctx)

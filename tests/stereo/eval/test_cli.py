@@ -444,6 +444,23 @@ def test_kitti_layout_gives_d1_background_and_foreground(runs, tmp_path, capsys)
     assert "obj_map" in _one_line_error(capsys, "evaluate")
 
 
+def test_a_model_fine_tuned_on_kitti_is_tested_on_the_pairs_it_held_out(runs, tmp_path):
+    root = tmp_path / "kitti"
+    _kitti_tree(root)  # 2 pairs
+    assert _train(tmp_path / "ft", "data.dataset=kitti2015", f"data.root={root}",
+                  "data.train_split=training", "data.holdout=1", "data.crop=null",
+                  "train.batch_size=1") == 0
+    out = tmp_path / "o"
+    assert main(["evaluate", "--checkpoint", str(tmp_path / "ft" / "checkpoints" / "last.pt"),
+                 "--checkpoint", str(_checkpoint(runs, "focused")), "--dataset", "kitti2015",
+                 "--root", str(root), "--resolution", "native", "--panels", "0",
+                 "--out", str(out), "--no-progress"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["num_images"] == 1  # pair 0 was trained on, by the first checkpoint
+    assert "Test pairs 1-1 of 2: those no checkpoint trained on." in (
+        out / "report.md").read_text()
+
+
 @pytest.mark.parametrize("workers", [0, 2])
 def test_a_training_sample_that_cannot_be_read_is_a_one_line_error(tmp_path, capsys, workers):
     # the scenes are 32x64; a DataLoader worker's error arrives wrapped in its traceback

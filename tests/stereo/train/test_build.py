@@ -13,6 +13,7 @@ from focused_stereo.training.build import (
     build_loss,
     build_model,
     build_test_set,
+    trained_pairs,
     uses_confidence,
 )
 from focused_stereo.training.config import load_config
@@ -138,3 +139,26 @@ def test_one_registry_serves_training_and_test_sets(tmp_path):
         build_test_set("kitti2015", None, cfg)
     with pytest.raises(DatasetError, match="is not a folder"):
         build_test_set("kitti2015", tmp_path / "missing", cfg)
+
+
+def test_a_kitti_test_set_leaves_out_the_pairs_a_checkpoint_trained_on(tiny_config, tmp_path,
+                                                                        sparse_kitti):
+    sparse_kitti(tmp_path, 5, size=(8, 16))
+    kitti = ["data.dataset=kitti2015", f"data.root={tmp_path}", "data.train_split=training"]
+    finetuned = tiny_config(*kitti, "data.holdout=2")
+    pretrained = tiny_config()  # FlyingShapes: never saw a KITTI pair
+    assert trained_pairs("kitti2015", finetuned, 5) == range(3)
+    assert trained_pairs("kitti2015", pretrained, 5) == range(0)
+    assert len(build_test_set("kitti2015", tmp_path, pretrained)) == 5  # all of them
+    held_out = build_test_set("kitti2015", tmp_path, finetuned)
+    assert list(held_out.indices) == [3, 4]  # the model's own validation pairs
+    assert torch.equal(held_out[0].disparity, build_dataset(finetuned, "val")[0].disparity)
+    # tested together, the model that never saw KITTI gets the same pairs; the smaller holdout
+    # of two fine-tuned models decides
+    together = build_test_set("kitti2015", tmp_path, pretrained, trained_by=[pretrained, finetuned])
+    assert list(together.indices) == [3, 4]
+    other = tiny_config(*kitti, "data.holdout=1")
+    assert list(build_test_set("kitti2015", tmp_path, finetuned,
+                               trained_by=[finetuned, other]).indices) == [4]
+    with pytest.raises(DatasetError, match="trained on all 5 pairs of split 'training'"):
+        build_test_set("kitti2015", tmp_path, tiny_config(*kitti))  # holdout 0

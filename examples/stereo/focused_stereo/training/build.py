@@ -53,6 +53,7 @@ __all__ = [
     "build_loss",
     "build_model",
     "build_test_set",
+    "trained_pairs",
     "parse_difficulty",
     "uses_confidence",
 ]
@@ -206,8 +207,8 @@ def _root(data: DataConfig) -> Path:
 
 # The one registry of datasets. A test set is the test split of the same entry: FlyingShapes
 # renders the held-out scenes of the config's data section (size, disparity range, difficulty,
-# seed); KITTI 2015 has no public test ground truth, so its labelled "training" pairs are tested
-# (the paper's validation); Middlebury 2014 is only tested on.
+# seed); KITTI 2015 has no public test ground truth, so its labelled "training" pairs are tested,
+# less those a run trained on (build_test_set); Middlebury 2014 is only tested on.
 _DATASETS: dict[str, DatasetEntry] = {
     "flying-shapes": DatasetEntry(
         lambda data, root, split, transform, seed, validation: FlyingShapes(
@@ -273,14 +274,31 @@ def settings_of_test_set(name: str, cfg: TrainConfig) -> dict[str, object]:
     return _DATASETS[name].test_settings(cfg)
 
 
-def build_test_set(name: str, root: Path | None, cfg: TrainConfig) -> Dataset:
+def trained_pairs(name: str, cfg: TrainConfig, count: int) -> range:
+    """The pairs of the test split of dataset ``name`` (``count`` of them) that a run of ``cfg``
+    trained on: all but the last ``data.holdout`` when it trained on that very split (KITTI
+    2015's labelled pairs, say), else none."""
+    if cfg.data.dataset != name or cfg.data.train_split != _DATASETS[name].test_split:
+        return range(0)
+    return range(max(count - cfg.data.holdout, 0))
+
+
+def build_test_set(
+    name: str, root: Path | None, cfg: TrainConfig, *,
+    trained_by: Sequence[TrainConfig] | None = None,
+) -> Dataset:
     """The test split of dataset ``name`` (see :func:`available_test_sets`), built from the
-    same registry entry as its training set.
+    same registry entry as its training set, less the pairs that a run of any config of
+    ``trained_by`` (default: ``cfg``) trained on (:func:`trained_pairs`).
+
+    KITTI 2015 has no public test ground truth, so a model fine-tuned on it is tested on the
+    pairs it held out (``data.holdout``, the paper's "KITTI Val"); a model that never saw KITTI,
+    tested together with fine-tuned ones, is tested on the same pairs.
 
     Raises:
         ConfigError: an unknown name.
-        DatasetError: no root where one is needed, a root where none is read, or files the
-            loader rejects.
+        DatasetError: no root where one is needed, a root where none is read, files the loader
+            rejects, or no pair left that was not trained on.
         FileNotFoundError: a root without the dataset's layout.
     """
     if name not in _DATASETS:
@@ -296,9 +314,21 @@ def build_test_set(name: str, root: Path | None, cfg: TrainConfig) -> Dataset:
         raise DatasetError(f"dataset '{name}' renders its scenes and reads no folder: drop "
                            f"--root {root}")
     try:
-        return entry.make(cfg.data, root, entry.test_split, None, cfg.train.seed, True)
+        dataset = entry.make(cfg.data, root, entry.test_split, None, cfg.train.seed, True)
     except ValueError as error:  # the loaders' checks of what they found (missing files...)
         raise DatasetError(f"dataset '{name}' at {root}: {error}") from None
+    count = len(dataset)
+    # Every run trains on the first pairs of the split, so together they trained on the longest.
+    seen = max((len(trained_pairs(name, run, count)) for run in trained_by or (cfg,)), default=0)
+    if seen == 0:
+        return dataset
+    if seen >= count:
+        raise DatasetError(
+            f"dataset '{name}': a checkpoint trained on all {count} pairs of split "
+            f"'{entry.test_split}' (data.holdout 0), so none is left to test on; train with "
+            "data.holdout > 0, or evaluate on another dataset"
+        )
+    return Subset(dataset, range(seen, count))
 
 
 class _EpochSubset(Subset):
