@@ -15,7 +15,7 @@ from focused_stereo.models import Prediction
 from focused_stereo.training.build import build_dataset, build_loss
 from focused_stereo.training.checkpoint import load_model, read_checkpoint
 from focused_stereo.training.config import load_config, save_config
-from focused_stereo.training.train import rank_weights, train, weights_at
+from focused_stereo.training.train import _Trainer, rank_weights, train, weights_at
 
 from focused_loss.metrics import RegressionEvaluator
 
@@ -44,7 +44,8 @@ def test_run_folder_holds_config_log_and_checkpoints(straight_run):
     assert [r["step"] for r in train_records] == [1, 2, 3, 4]
     assert all(r["loss"] > 0 and r["epe"] >= 0 for r in train_records)
     # Milestone at step 2 halves the learning rate (cpu-small's optim.lr_decay is 0.5).
-    assert [r["lr"] for r in train_records] == [1e-3, 5e-4, 5e-4, 5e-4]
+    # each step's own rate: the milestone at step 2 decays it from the third step on
+    assert [r["lr"] for r in train_records] == [1e-3, 1e-3, 5e-4, 5e-4]
     (val,) = [r for r in records if r["kind"] == "val"]
     assert val["step"] == 4 and val == {"kind": "val", "step": 4, **result.metrics}
     assert set(result.metrics) == {"epe", "bad1", "bad3", "bad5", "auc_avr", "auc_opt", "ratio"}
@@ -149,6 +150,39 @@ def test_resuming_a_finished_run_changes_nothing(straight_run, tmp_path):
     again = train(cfg, copy, resume=True, progress=False)
     assert again.step == 4 and again.metrics == result.metrics
     assert_same_state(again.checkpoint, result.checkpoint)
+
+
+def _val_steps(run_dir):
+    records = map(json.loads, (run_dir / "log.jsonl").read_text().splitlines())
+    return [r["step"] for r in records if r["kind"] == "val"]
+
+
+def test_a_run_killed_in_its_final_validation_validates_again_on_resume(tiny_config, tmp_path,
+                                                                        monkeypatch):
+    # The last step is a checkpoint step (6) but not a validation step (4): the checkpoint of
+    # step 6 holds the metrics of step 4 when the final validation is killed.
+    cfg = tiny_config("data.length=6", "train.iterations=6", "train.ckpt_every=3",
+                      "train.val_every=4")
+    straight = train(cfg, tmp_path / "straight", progress=False)
+    assert _val_steps(tmp_path / "straight") == [4, 6]
+    validate = _Trainer.validate
+
+    def killed_at_the_end(self):
+        if self.step == 6:
+            raise KeyboardInterrupt("killed in the final validation")
+        return validate(self)
+
+    monkeypatch.setattr(_Trainer, "validate", killed_at_the_end)
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, tmp_path / "killed", progress=False)
+    monkeypatch.undo()
+    killed = read_checkpoint(tmp_path / "killed" / "checkpoints" / "last.pt")
+    resumed = train(cfg, tmp_path / "killed", resume=True, progress=False)
+    assert _val_steps(tmp_path / "killed") == [4, 6]
+    assert resumed.metrics == straight.metrics
+    final = read_checkpoint(resumed.checkpoint)
+    assert final["metrics"] == straight.metrics
+    assert (killed["metrics_step"], final["metrics_step"]) == (4, 6)
 
 
 def _train_records(run_dir):
@@ -349,8 +383,8 @@ class _RecordingWriter:
 
     instances: list["_RecordingWriter"] = []
 
-    def __init__(self, log_dir):
-        self.log_dir, self.scalars, self.closed = log_dir, [], False
+    def __init__(self, log_dir, purge_step=None):
+        self.log_dir, self.purge_step, self.scalars, self.closed = log_dir, purge_step, [], False
         self.instances.append(self)
 
     def add_scalar(self, tag, value, step):
@@ -385,3 +419,22 @@ def test_tensorboard_gets_every_logged_scalar_when_installed(tiny_config, tmp_pa
     for tag, value, step in writer.scalars:
         kind, key = tag.split("/")
         assert value == records[kind, step][key], tag
+    assert writer.purge_step is None
+
+
+def test_a_resumed_run_drops_the_tensorboard_events_it_redoes(straight_run, tmp_path,
+                                                              monkeypatch):
+    fake = type(sys)("torch.utils.tensorboard")
+    fake.SummaryWriter = _RecordingWriter
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", fake)
+    monkeypatch.setattr(_RecordingWriter, "instances", [])
+    cfg, result = straight_run
+    copy = tmp_path / "copy"
+    (copy / "checkpoints").mkdir(parents=True)
+    # resumed at step 2, it redoes steps 3 and 4, whose events the folder may already hold
+    (copy / "checkpoints" / "last.pt").write_bytes(
+        (result.checkpoint.parent / "step_0000002.pt").read_bytes())
+    train(cfg, copy, resume=True, progress=False)
+    (writer,) = _RecordingWriter.instances
+    assert writer.purge_step == 3
+    assert min(step for _, _, step in writer.scalars) == 3

@@ -12,6 +12,7 @@ reads it back into the training objects::
      "data": {"seed", "epoch", "batch", "world_size"},  # position in the data stream (a
                                           # function of the step) and the number of processes
      "metrics": {...},                    # the last validation's metrics
+     "metrics_step": int | None,          # the step they were measured at (None: unknown)
      "log_window": {"loss", "steps", "epe"}}  # sums of the steps since the last train record
 
 ``torch.load`` does not check the CRCs of the zip file ``torch.save`` writes, so damaged bytes
@@ -176,6 +177,7 @@ def training_state(
     batches_per_epoch: int,
     world_size: int,
     metrics: dict[str, float],
+    metrics_step: int | None = None,
     log_window: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The checkpoint payload of a run after ``step`` optimiser steps (see the module docstring);
@@ -194,6 +196,7 @@ def training_state(
         "data": {"seed": config.train.seed, "epoch": epoch, "batch": batch,
                  "world_size": world_size},
         "metrics": metrics,
+        "metrics_step": metrics_step,
         "log_window": log_window,
     }
 

@@ -141,15 +141,18 @@ class _Log:
         self.enabled = enabled
         self.tensorboard = None
 
-    def open_tensorboard(self) -> None:
-        """Start the TensorBoard writer (after the run folder passed its checks)."""
+    def open_tensorboard(self, resumed_at: int | None) -> None:
+        """Start the TensorBoard writer (after the run folder passed its checks); a run resumed
+        at step ``resumed_at`` drops the events of later steps, which it redoes, as
+        :meth:`truncate_after` does for the JSONL log."""
         if not self.enabled:
             return
         try:
             from torch.utils.tensorboard import SummaryWriter
         except ImportError:  # TensorBoard is optional
             return
-        self.tensorboard = SummaryWriter(str(self.run_dir / "tensorboard"))
+        purge_step = None if resumed_at is None else resumed_at + 1
+        self.tensorboard = SummaryWriter(str(self.run_dir / "tensorboard"), purge_step=purge_step)
 
     def truncate_after(self, step: int) -> None:
         """Drop records of steps after ``step`` (work a resumed run redoes)."""
@@ -270,6 +273,10 @@ class _Trainer:
         )
         self.step = 0
         self.metrics: dict[str, float] = {}
+        # The step self.metrics were measured at; None: none yet, or unknown (a checkpoint
+        # written before checkpoints recorded it).
+        self.metrics_step: int | None = None
+        self.step_lr = cfg.optim.lr  # the learning rate of the newest step
         # The steps since the last train record: their summed loss (the same on every process),
         # their count, and this process's summed EPE terms; checkpoints keep them.
         self.window_loss, self.window_steps = 0.0, 0
@@ -297,7 +304,7 @@ class _Trainer:
                 self.run_dir.mkdir(parents=True, exist_ok=True)
                 save_config(cfg, self.run_dir / "config.yaml")
                 self.log.path.write_text("")
-        self.log.open_tensorboard()
+        self.log.open_tensorboard(self.step if resume else None)
         if ctx.distributed:
             device_ids = [ctx.device.index] if ctx.device.type == "cuda" else None
             self.model = DistributedDataParallel(self.model, device_ids=device_ids)
@@ -334,6 +341,7 @@ class _Trainer:
             scaler=self.scaler,
         )
         self.metrics = {} if revalidate else dict(state.get("metrics", {}))
+        self.metrics_step = None if revalidate else state.get("metrics_step")
         window = state.get("log_window")
         if window is not None:
             self.window_loss, self.window_steps = float(window["loss"]), int(window["steps"])
@@ -399,6 +407,7 @@ class _Trainer:
             nn.utils.clip_grad_norm_(self.model.parameters(), max_norm)
         self.scaler.step(self.optimizer)
         self.scaler.update()
+        self.step_lr = self.optimizer.param_groups[0]["lr"]  # this step's, for the log
         self.scheduler.step()
         with torch.no_grad():
             error = (predictions[0] - target).abs() * valid
@@ -437,6 +446,7 @@ class _Trainer:
             batches_per_epoch=self.batches_per_epoch,
             world_size=self.ctx.world_size,
             metrics=self.metrics,
+            metrics_step=self.metrics_step,
             log_window={"loss": self.window_loss, "steps": self.window_steps,
                         "epe": window_epe},
         )
@@ -495,7 +505,6 @@ class _Trainer:
             dynamic_ncols=True,
         )
         started, started_step = time.perf_counter(), self.step
-        validated_at = self.step
         # The step whose state the newest checkpoint holds, as this process knows it: never read
         # from the file system, where rank 0 may still be writing last.pt while another rank
         # looks (a rank that then saved again would wait in a collective rank 0 never joins).
@@ -530,7 +539,7 @@ class _Trainer:
                             "epoch": epoch,
                             "loss": self.window_loss / self.window_steps,
                             "epe": total / count if count else None,
-                            "lr": self.optimizer.param_groups[0]["lr"],
+                            "lr": self.step_lr,
                             "steps_per_s": (self.step - started_step)
                             / (time.perf_counter() - started),
                         }
@@ -544,13 +553,14 @@ class _Trainer:
                         self.window_epe.zero_()
                     if run.val_every and self.step % run.val_every == 0:
                         self._validate_and_log()
-                        validated_at = self.step
                     if run.ckpt_every and self.step % run.ckpt_every == 0:
                         self.save()
                         saved_at = self.step
                     if self.step >= run.iterations:
                         break
-            if validated_at != self.step or not self.metrics:
+            # From the step the metrics were measured at, not the step resumed at: a run killed
+            # in its final validation resumes from a checkpoint of that step with older metrics.
+            if self.metrics_step != self.step or not self.metrics:
                 self._validate_and_log()
                 saved_at = None  # the last checkpoint must carry these metrics
             if saved_at != self.step:
@@ -563,6 +573,7 @@ class _Trainer:
         if len(self.val_set) == 0:
             return
         self.metrics = self.validate()
+        self.metrics_step = self.step
         self.log.write({"kind": "val", "step": self.step, **self.metrics})
         if self.ctx.is_main:
             # Beside a progress bar, as it always was; without one (progress=False, e.g.
