@@ -24,7 +24,7 @@ from typing import Any
 
 import torch
 
-from focused_stereo.errors import UserError
+from focused_stereo.errors import ConfigError, UserError
 from focused_stereo.evaluation.evaluate import DEFAULT_RESOLUTIONS, evaluate
 from focused_stereo.evaluation.report import format_table
 from focused_stereo.training.build import build_dataset, build_test_set
@@ -38,6 +38,7 @@ __all__ = [
     "CpuBudget",
     "GridRun",
     "ablation_grid",
+    "gamma_names",
     "pretrain_baseline",
     "run_reproduce",
     "train_grid",
@@ -59,13 +60,31 @@ class GridRun:
     model: dict[str, Any] = field(default_factory=dict)
 
 
+def gamma_names(gammas: Sequence[float]) -> list[str]:
+    """Each gamma as run folders and table rows name it (``%g``).
+
+    Raises:
+        ConfigError: two gammas with one name (given twice, or equal to 6 significant digits):
+            they would train into one folder and count twice in the results.
+    """
+    names = [f"{g:g}" for g in gammas]
+    for i, name in enumerate(names):
+        if name in names[:i]:
+            raise ConfigError(f"gamma {name} is given twice (to 6 significant digits)")
+    return names
+
+
 def ablation_grid(gammas: Sequence[float] = PAPER_GAMMAS) -> list[GridRun]:
-    """The baseline (L1, no confidence) and focused L1 with the power prior for each gamma."""
+    """The baseline (L1, no confidence) and focused L1 with the power prior for each gamma.
+
+    Raises:
+        ConfigError: a gamma given twice (:func:`gamma_names`).
+    """
     runs = [GridRun("baseline (L1)", "baseline", {"name": "l1"})]
     runs += [
-        GridRun(f"focused γ={g:g}", f"focused-gamma{g:g}",
+        GridRun(f"focused γ={name}", f"focused-gamma{name}",
                 {"name": "focused-l1", "prior": "power", "gamma": g})
-        for g in gammas
+        for g, name in zip(gammas, gamma_names(gammas), strict=True)
     ]
     return runs
 

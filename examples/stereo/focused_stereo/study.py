@@ -24,7 +24,6 @@ from __future__ import annotations
 import json
 import math
 import multiprocessing
-import statistics
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -38,7 +37,7 @@ from focused_stereo.errors import ConfigError
 from focused_stereo.evaluation.evaluate import evaluate
 from focused_stereo.files import atomic_write_text
 from focused_stereo.provenance import provenance
-from focused_stereo.reproduce import CPU_BUDGETS, CpuBudget, GridRun, ablation_grid
+from focused_stereo.reproduce import CPU_BUDGETS, CpuBudget, GridRun, ablation_grid, gamma_names
 from focused_stereo.training.build import build_test_set
 from focused_stereo.training.config import TrainConfig, config_to_dict, updated_config
 from focused_stereo.training.train import train
@@ -119,10 +118,10 @@ def _label(model: str, gamma: float | None, logit_penalty: float | None = None) 
 def _paper_loss_runs(gammas: Sequence[float]) -> list[GridRun]:
     """The paper's configuration exactly (no logit penalty, single-conv confidence heads), beside
     the defaults."""
-    return [GridRun(_label("focused", g, 0.0), f"focused-gamma{g:g}-paper",
+    return [GridRun(_label("focused", g, 0.0), f"focused-gamma{name}-paper",
                     {"name": "focused-l1", "prior": "power", "gamma": g, "logit_penalty": 0.0},
                     {"confidence_hidden": 0})
-            for g in gammas]
+            for g, name in zip(gammas, gamma_names(gammas), strict=True)]
 
 
 def _evaluate_seed(seed: int, checkpoints: dict[str, str], cfg: TrainConfig,
@@ -299,9 +298,11 @@ def t_quantile_975(df: int) -> float:
 
 
 def _interval(values: Sequence[float]) -> dict:
+    # By hand rather than with statistics.stdev, which raises on NaN or inf instead of passing
+    # them on to an interval that no verdict can rest on.
     n = len(values)
-    mean = statistics.fmean(values)
-    std = statistics.stdev(values) if n > 1 else math.nan
+    mean = math.fsum(values) / n if n else math.nan
+    std = math.sqrt(math.fsum((v - mean) ** 2 for v in values) / (n - 1)) if n > 1 else math.nan
     half = t_quantile_975(n - 1) * std / math.sqrt(n) if n > 1 else math.nan
     return {"mean": mean, "std": std, "n": n, "ci95": [mean - half, mean + half]}
 
@@ -370,21 +371,35 @@ def summarize(runs: Sequence[dict]) -> dict:
             "per_gamma": outcomes,
         }
     cases = []
+    baselines = by_label.get("baseline", {})
     for label in focused:
         for seed, run in sorted(by_label[label].items()):
-            reference = by_label["baseline"][seed]["epe"]
+            if run.get("ensemble_epe") is None or seed not in baselines:
+                continue  # not evaluated, or no baseline to ensemble with
+            reference = baselines[seed]["epe"]
             cases.append({"model": label, "seed": seed,
                           "beats_both": run["ensemble_epe"] < min(run["epe"], reference)})
     wins = sum(case["beats_both"] for case in cases)
     verdicts["ensemble_beats_both_members"] = {
-        "verdict": "holds" if wins == len(cases) else "does not hold",
+        "verdict": "undecided" if not cases else "holds" if wins == len(cases)
+        else "does not hold",
         "cases": cases, "wins": wins, "of": len(cases),
     }
+
+    # False when a value is missing (or NaN): a check that cannot be made is not passed.
+    def below(value: float | None, bar: float | None) -> bool:
+        return value is not None and bar is not None and value < bar
+
+    def at_least(value: float | None, bar: float | None) -> bool:
+        return value is not None and bar is not None and value >= bar
+
     verdicts["confidence_ranks_errors"] = {
         label: {
-            "auc_below_random": all(r["auc_avr"] < r["auc_random"] for r in seeds.values()),
-            "ratio_at_least_lrc": all(r["ratio"] >= r["lrc_ratio"] for r in seeds.values()),
-            "top5_below_full_density": all(r["top5_error_rate"] < r["error_rate"]
+            "auc_below_random": all(below(r.get("auc_avr"), r.get("auc_random"))
+                                    for r in seeds.values()),
+            "ratio_at_least_lrc": all(at_least(r.get("ratio"), r.get("lrc_ratio"))
+                                      for r in seeds.values()),
+            "top5_below_full_density": all(below(r.get("top5_error_rate"), r.get("error_rate"))
                                            for r in seeds.values()),
         }
         for label, seeds in by_label.items() if label in focused or label in paper_loss

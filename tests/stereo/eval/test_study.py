@@ -9,6 +9,7 @@ import pytest
 import torch
 from focused_stereo.cli import main
 from focused_stereo.errors import ConfigError
+from focused_stereo.reproduce import ablation_grid
 from focused_stereo.study import run_study, summarize, t_quantile_975
 
 from focused_loss.functional import DEFAULT_LOGIT_PENALTY as DEFAULT
@@ -132,6 +133,36 @@ def _fair_epe_summary():
     # 95 % interval that holds 0 on both sides
     return summarize(_runs([2.0, 2.2, 2.1], [2.3, 2.1, 2.15], [2.0, 2.2, 2.1],
                            {0.0: [0.7, 0.72, 0.71]}))
+
+
+def test_summary_of_incomplete_or_non_finite_runs_is_undecided_not_an_error():
+    runs = _runs([2.0, 2.2, 2.1], [2.1, 2.31, 2.19], [2.0, 2.2, 2.1], {0.0: [0.7, 0.72, 0.71]})
+    focused = [r for r in runs if r["model"] == "focused"]
+    focused[1]["epe"] = math.nan  # a diverged evaluation
+    for run in focused:
+        run["ensemble_epe"] = None  # no ensemble evaluated
+    summary = summarize(runs)
+    assert math.isnan(summary["differences"]["fair"]["focused γ=0"]["epe"]["mean"])
+    verdicts = summary["verdicts"]
+    assert verdicts["focused_improves_epe"]["fair"]["focused γ=0"] == "undecided"
+    assert verdicts["ensemble_beats_both_members"] == {
+        "verdict": "undecided", "cases": [], "wins": 0, "of": 0}
+    focused[0]["lrc_ratio"] = None  # a check that cannot be made is not passed
+    assert not summarize(runs)["verdicts"]["confidence_ranks_errors"]["focused γ=0"][
+        "ratio_at_least_lrc"]
+    # a seed without its baseline: no paired difference and no ensemble case for it
+    without = [r for r in runs if not (r["model"] == "baseline" and r["seed"] == 2)]
+    assert summarize(without)["differences"]["fair"]["focused γ=0"]["epe"]["n"] == 2
+
+
+def test_a_gamma_given_twice_is_refused_before_any_training(tmp_path):
+    with pytest.raises(ConfigError, match="gamma 1 is given twice"):
+        run_study(tmp_path, seeds=2, gammas=(0.0, 1.0, 1.0))
+    with pytest.raises(ConfigError, match="gamma 0.5 is given twice"):
+        run_study(tmp_path, seeds=2, paper_loss_gammas=(0.5, 0.50000001))
+    assert not any(tmp_path.iterdir())
+    with pytest.raises(ConfigError, match="gamma 2 is given twice"):  # reproduce's grid too
+        ablation_grid([2.0, 0.0, 2.0])
 
 
 def test_the_centre_of_a_paired_interval_is_the_mean_difference():
