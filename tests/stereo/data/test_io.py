@@ -62,10 +62,11 @@ def test_pfm_known_bytes_little_endian_colour(tmp_path):
     [
         b"Pf\r\n2 1\r\n-1.0\r\n",  # CRLF line ends
         b"Pf \n2  1 \n-1.0 \n",  # trailing spaces before each line end
-        b"Pf\n2\t1\n-1.0\n\n",  # a tab, and an empty line before the data
+        b"Pf\n2\t1\n-1.0\n",  # a tab
+        b"Pf\r2 1\r-1.0\r",  # CR line ends
         b"Pf 2 1 -1.0 ",  # one line, ended by a space
     ],
-    ids=["crlf", "trailing-spaces", "tab-and-blank-line", "one-line"],
+    ids=["crlf", "trailing-spaces", "tab", "cr", "one-line"],
 )
 def test_pfm_known_bytes_header_whitespace(tmp_path, header):
     # the data start where the header's whitespace ends, not one byte into it (values ~1e-44)
@@ -98,6 +99,12 @@ def test_write_pfm_accepts_tensors_and_2d(tmp_path):
         (b"Pf\n2 2\n-1\n" + bytes(17), "does not match"),  # one byte too many
         (b"PF\n2 2\n-1\n" + bytes(16), "truncated"),  # colour needs 3x the data
         (b"Pf\n1 1\n-1\n" + bytes(8), "does not match"),
+        # a CRLF header cut short by a byte or two: the data would be read one byte early
+        (b"Pf\r\n2 2\r\n-1\r\n" + bytes(15), "truncated"),
+        (b"Pf\r\n2 2\r\n-1\r\n" + bytes(14), "truncated"),
+        (b"Pf\n2 2\n-1 \n" + bytes(15), "truncated"),
+        (b"Pf\n2 2\n-1\n\n" + bytes(16), "does not match"),  # a blank line: not a PFM
+        (b"Pf 2 2 -1\t" + bytes(17), "does not match"),
         (b"Pf\n2", "header is incomplete"),
         (b"", "header is incomplete"),
     ],

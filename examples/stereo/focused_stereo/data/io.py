@@ -39,8 +39,11 @@ __all__ = [
 
 PathLike = str | os.PathLike
 
-# magic, width, height, scale; the whitespace after the scale is checked against the data size.
+# magic, width, height, scale (by tokens: some writers put width and height on two lines)
 _PFM_HEADER = re.compile(rb"\A(\S+)\s+(\S+)\s+(\S+)\s+(\S+)")
+# What ends the header: spaces, then one line end ("\r\n" from Windows writers counts as one);
+# without a line end, the one whitespace byte after the scale.
+_PFM_LINE_END = re.compile(rb"[ \t]*(?:\r\n|\n|\r)")
 _PFM_CHANNELS = {b"Pf": 1, b"PF": 3}
 _KITTI_SCALE = 256.0
 # Single-channel modes read directly, as convert("RGB") would cast them to uint8 (0.5 -> 0);
@@ -77,20 +80,21 @@ def read_pfm(path: PathLike) -> torch.Tensor:
         raise ValueError(f"{path}: PFM scale must be finite and non-zero, got {scale}")
     channels = _PFM_CHANNELS[magic]
     size = 4 * width * height * channels
-    # The data are the last `size` bytes; what lies between them and the scale must be the
-    # header's terminating whitespace ("\n", "\r\n", ...), else the data would be read shifted.
-    after = len(data) - header.end()
-    offset = len(data) - size
-    if after <= size:
+    # The data start where the header ends, found from the header's bytes alone, and must fill
+    # the rest of the file exactly: a file cut short, or a header misread, is refused rather
+    # than read shifted by a byte or two.
+    line_end = _PFM_LINE_END.match(data, header.end())
+    offset = line_end.end() if line_end else header.end() + 1
+    found = len(data) - offset
+    if found < size:
         raise ValueError(
             f"{path}: PFM data truncated: {width}x{height}x{channels} float32 need {size} "
-            f"bytes after the header, found {max(after - 1, 0)}"
+            f"bytes after the header, found {max(found, 0)}"
         )
-    if not data[header.end() : offset].isspace():
+    if found > size or (line_end is None and not data[header.end() : offset].isspace()):
         raise ValueError(
             f"{path}: PFM data size does not match the header: {width}x{height}x{channels} "
-            f"float32 need {size} bytes after the whitespace that ends the header, found "
-            f"{after} bytes after the scale"
+            f"float32 need {size} bytes after the line end that ends the header, found {found}"
         )
     dtype = np.dtype("<f4" if scale < 0 else ">f4")
     values = np.frombuffer(data, dtype=dtype, count=size // 4, offset=offset)
