@@ -285,7 +285,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     try:
         metrics = evaluate(
             models, dataset, dataset_name=args.dataset, resolution=resolution,
-            threshold=args.roc_threshold, ensemble_with=args.ensemble_with, **fraction,
+            threshold=args.roc_threshold, auc_convention=args.auc_convention,
+            ensemble_with=args.ensemble_with, **fraction,
             lrc=args.lrc, limit=args.limit,
             device=ctx.device, out_dir=Path(args.out), num_panels=args.panels,
             title=f"Evaluation on {args.dataset}", notes=notes, progress=_progress(args),
@@ -465,6 +466,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--roc-threshold", type=_positive_float, default=1.0, metavar="PX",
                    help="theta of the confidence ROC: a pixel is wrong if its error exceeds it "
                         "(default %(default)s, the paper's; 3 is common on KITTI)")
+    p.add_argument("--auc-convention", choices=("densities", "from_zero"), default="densities",
+                   help="AUC over the ROC's 20 densities 0.05..1 only (default, the paper's) or "
+                        "with the first point extended to density 0")
     p.add_argument("--ensemble-with", metavar="BASELINE_CKPT",
                    help="add the confidence-guided ensemble of each confidence model with this "
                         "baseline")

@@ -454,9 +454,10 @@ def test_a_model_fine_tuned_on_kitti_is_tested_on_the_pairs_it_held_out(runs, tm
     assert main(["evaluate", "--checkpoint", str(tmp_path / "ft" / "checkpoints" / "last.pt"),
                  "--checkpoint", str(_checkpoint(runs, "focused")), "--dataset", "kitti2015",
                  "--root", str(root), "--resolution", "native", "--panels", "0",
-                 "--out", str(out), "--no-progress"]) == 0
+                 "--auc-convention", "from_zero", "--out", str(out), "--no-progress"]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["num_images"] == 1  # pair 0 was trained on, by the first checkpoint
+    assert metrics["conventions"]["auc_convention"] == "from_zero"
     assert "Test pairs 1-1 of 2: those no checkpoint trained on." in (
         out / "report.md").read_text()
 

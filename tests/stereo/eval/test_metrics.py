@@ -6,6 +6,7 @@ import pytest
 import torch
 from focused_stereo.data.datasets import StereoSample
 from focused_stereo.data.flying_shapes import FlyingShapes
+from focused_stereo.errors import ConfigError
 from focused_stereo.evaluation.evaluate import (
     _metrics,
     _region_masks,
@@ -16,7 +17,13 @@ from focused_stereo.evaluation.evaluate import (
 )
 from focused_stereo.evaluation.report import _COLUMNS, _KITTI_COLUMNS
 
-from focused_loss.metrics import RegressionEvaluator, bad_key, regression_metrics
+from focused_loss.metrics import (
+    RegressionEvaluator,
+    bad_key,
+    optimal_auc,
+    oracle_auc,
+    regression_metrics,
+)
 
 DISPARITY_KEYS = ["epe", "bad1", "bad3", "bad5", "d1_all", "d1_bg", "d1_fg"]
 
@@ -26,7 +33,8 @@ def _evaluated(*images):
     row = _Row("model.pt", {"loss": "l1"}, None, RegressionEvaluator())
     for pred, gt, valid, obj_map in images:
         _update(row, pred, None, gt, valid, obj_map, None)
-    return _metrics({"m": row}, dataset_name="d", resolution=None, threshold=1.0, fraction=0.15)
+    return _metrics({"m": row}, dataset_name="d", resolution=None, threshold=1.0,
+                    convention="densities", fraction=0.15)
 
 
 def test_metrics_json_layout_and_d1_split_by_obj_map():
@@ -141,6 +149,22 @@ def test_roc_threshold_decides_which_pixels_are_wrong(stub_checkpoints, threshol
     assert entry["bad1"] == pytest.approx(44 / 80) and entry["bad3"] == pytest.approx(20 / 80)
     assert entry["error_rate"] == pytest.approx(entry[bad])
     assert entry["roc"]["error_rate"][-1] == pytest.approx(entry[bad])  # density 1
+
+
+@pytest.mark.parametrize(("convention", "width"), [("densities", 0.95), ("from_zero", 1.0)])
+def test_the_auc_convention_is_the_users_choice(stub_checkpoints, convention, width):
+    target, disparity, confidence = _errors_and_confidence()
+    tied = _stub_evaluation(stub_checkpoints, target, disparity, torch.full_like(target, 0.5),
+                            auc_convention=convention)
+    assert tied["auc_avr"] == pytest.approx(width * 44 / 80)  # flat at the error rate
+    ranked = _stub_evaluation(stub_checkpoints, target, disparity, confidence,
+                              auc_convention=convention)
+    # one image: its oracle on the grid, and the paper's closed form over [0, 1]
+    assert ranked["auc_opt"] == pytest.approx(oracle_auc(44 / 80, convention=convention))
+    assert ranked["auc_opt_closed_form"] == pytest.approx(optimal_auc(44 / 80))
+    assert ranked["ratio_closed_form"] == pytest.approx(optimal_auc(44 / 80) / ranked["auc_avr"])
+    with pytest.raises(ConfigError, match="AUC convention must be one of densities, from_zero"):
+        _stub_evaluation(stub_checkpoints, target, disparity, confidence, auc_convention="trapz")
 
 
 def test_auc_random_is_what_an_uninformative_confidence_scores(stub_checkpoints):

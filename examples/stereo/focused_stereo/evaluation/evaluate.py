@@ -28,6 +28,7 @@ import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import get_args
 
 import torch
 from torch import Tensor, nn
@@ -35,6 +36,7 @@ from torch.utils.data import Dataset
 from tqdm import tqdm
 
 from focused_loss.metrics import ConfidenceEvaluator, RegressionEvaluator
+from focused_loss.metrics.confidence import AucConvention
 from focused_stereo.data.datasets import StereoSample
 from focused_stereo.errors import ConfigError, DatasetError, read_sample
 from focused_stereo.evaluation.ensemble import confidence_guided_ensemble
@@ -173,6 +175,7 @@ def evaluate(
     dataset_name: str = "",
     resolution: tuple[int, int] | None = None,
     threshold: float = 1.0,
+    auc_convention: AucConvention = "densities",
     ensemble_with: Path | None = None,
     ensemble_name: str = "baseline",
     ensemble_fraction: float = 0.15,
@@ -194,6 +197,9 @@ def evaluate(
         dataset_name: recorded in ``metrics.json``.
         resolution: ``(H, W)`` the networks run at; ``None``: each pair's own size.
         threshold: theta of the confidence ROC in pixels (the paper: 1; KITTI often 3).
+        auc_convention: how the AUCs integrate the ROC's densities 0.05, ..., 1:
+            ``"densities"`` (the paper's: those 20 points only) or ``"from_zero"`` (the first
+            point extended to density 0); see :func:`focused_loss.metrics.auc`.
         ensemble_with: a baseline checkpoint; each confidence model gets a row
             ``"<name> + ensemble"`` where its ``ensemble_fraction`` least-confident pixels per
             image take the baseline's disparity. The baseline is a row of its own
@@ -210,7 +216,8 @@ def evaluate(
 
     Returns:
         The ``metrics.json`` content: ``{"models": {name: {"epe", "bad1", "bad3", "bad5",
-        "d1_all", ["d1_bg", "d1_fg"], "auc_avr", "auc_opt", "ratio", "checkpoint", ...}},
+        "d1_all", ["d1_bg", "d1_fg"], "auc_avr", "auc_opt", "ratio", "auc_opt_closed_form",
+        "ratio_closed_form", "auc_random", "checkpoint", ...}},
         "dataset", "resolution", "num_images", "conventions", "provenance"}``, the last from
         :func:`focused_stereo.provenance.provenance`; confidence fields are ``None`` for rows
         without confidence.
@@ -227,6 +234,9 @@ def evaluate(
         raise ConfigError(f"ensemble fraction must lie in [0, 1], got {ensemble_fraction}")
     if not (math.isfinite(threshold) and threshold > 0):
         raise ConfigError(f"ROC threshold must be a finite number of pixels > 0, got {threshold}")
+    if auc_convention not in get_args(AucConvention):
+        raise ConfigError(f"AUC convention must be one of {', '.join(get_args(AucConvention))},"
+                          f" got {auc_convention!r}")
     if limit is not None and limit < 1:
         raise ConfigError(f"limit must be >= 1 pair, got {limit}")
     if num_panels < 0:
@@ -237,7 +247,8 @@ def evaluate(
     baseline = _baseline(loaded, ensemble_with, ensemble_name, device)
     if baseline is not None and baseline not in loaded:
         loaded.append(baseline)
-    rows = _make_rows(loaded, baseline, threshold=threshold, lrc=lrc, device=device)
+    rows = _make_rows(loaded, baseline, threshold=threshold, convention=auc_convention, lrc=lrc,
+                      device=device)
     if baseline is not None and not any(model is not baseline and model.has_confidence
                                         for model in loaded):
         raise ConfigError(f"ensemble baseline {ensemble_with}: no model with confidence heads "
@@ -266,7 +277,8 @@ def evaluate(
                 panels.append(f"panels/{name}")
         _merge_across_ranks(rows, ctx, device)
         metrics = _metrics(rows, dataset_name=dataset_name, resolution=resolution,
-                           threshold=threshold, fraction=ensemble_fraction)
+                           threshold=threshold, convention=auc_convention,
+                           fraction=ensemble_fraction)
         if staging is not None:
             _write_outputs(staging, metrics, panels, threshold=threshold, title=title,
                            notes=notes)
@@ -328,7 +340,7 @@ def _baseline(loaded: list[_Model], path: Path | None, name: str,
 
 
 def _make_rows(loaded: list[_Model], baseline: _Model | None, *, threshold: float,
-               lrc: bool, device: torch.device) -> dict[str, _Row]:
+               convention: AucConvention, lrc: bool, device: torch.device) -> dict[str, _Row]:
     rows: dict[str, _Row] = {}
 
     def add(name: str, model: _Model, source: str | None) -> None:
@@ -336,7 +348,8 @@ def _make_rows(loaded: list[_Model], baseline: _Model | None, *, threshold: floa
             raise ConfigError(f"two rows are named '{name}': give the checkpoints distinct names")
         # State on the evaluation device, also on a rank that gets no pair: NCCL reduces CUDA
         # tensors only.
-        confidence = ConfidenceEvaluator(threshold=threshold, device=device) if source else None
+        confidence = (ConfidenceEvaluator(threshold=threshold, convention=convention,
+                                          device=device) if source else None)
         rows[name] = _Row(str(model.path), describe_model(model.cfg), source,
                           RegressionEvaluator(device=device), confidence)
 
@@ -423,7 +436,8 @@ def _merge_across_ranks(rows: dict[str, _Row], ctx: DistContext, device: torch.d
 
 
 def _metrics(rows: dict[str, _Row], *, dataset_name: str, resolution: tuple[int, int] | None,
-             threshold: float, fraction: float) -> dict:
+             threshold: float, fraction: float,
+             convention: AucConvention = "densities") -> dict:
     models = {}
     num_images = 0
     for name, row in rows.items():
@@ -450,6 +464,9 @@ def _metrics(rows: dict[str, _Row], *, dataset_name: str, resolution: tuple[int,
             # The AUC_avr to beat: that of a confidence that carries no information.
             entry["auc_random"] = confidence["auc_random"]
             entry["auc_opt_pooled"] = confidence["auc_opt_pooled"]
+            # The paper's tables print the closed-form optimum over [0, 1] (optimal_auc).
+            entry["auc_opt_closed_form"] = confidence["auc_opt_closed_form"]
+            entry["ratio_closed_form"] = confidence["ratio_closed_form"]
             entry["error_rate"] = confidence["error_rate"]
             entry["roc"] = {"densities": list(confidence["densities"]),
                             "error_rate": list(confidence["roc"])}
@@ -464,6 +481,9 @@ def _metrics(rows: dict[str, _Row], *, dataset_name: str, resolution: tuple[int,
             "disparity_metrics_at": "ground-truth resolution (predictions resized bilinearly, "
                                     "disparity scaled by the width ratio)",
             "auc": "per-image mean (AUC_avr, AUC_opt); roc: whole-dataset curve",
+            "auc_convention": convention,
+            "auc_opt": "oracle on the same densities and convention (auc_opt_closed_form: "
+                       "the paper's closed form over [0, 1])",
             "roc_threshold": threshold,
             "d1": "|d - d_gt| > 3 px and > 0.05 * d_gt",
             "ensemble_fraction": fraction,

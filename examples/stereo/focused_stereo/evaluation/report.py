@@ -33,6 +33,10 @@ _COLUMNS = (
     ("D1-all", "d1_all"),
 )
 _KITTI_COLUMNS = (("D1-bg", "d1_bg"), ("D1-fg", "d1_fg"))
+_CONVENTION_TEXT = {
+    "densities": "integrate the 20 densities 5 %..100 % only (the paper's; width 0.95)",
+    "from_zero": "integrate from density 0, the first point extended to it (width 1)",
+}
 
 
 def write_metrics_json(path: Path, metrics: Mapping) -> None:
@@ -92,15 +96,18 @@ def write_report(
                  f"images; test resolution: {metrics.get('resolution') or 'native'}.")
     lines.append("")
     if conventions:
+        auc_convention = _CONVENTION_TEXT.get(conventions.get("auc_convention"),
+                                              "over the densities")
         lines.append(
             f"EPE, n px Error and D1-all are {conventions.get('disparity_reduction', '?')} over "
             f"the valid ground-truth pixels at the ground truth's resolution; AUC_avr is the "
             f"mean of per-image AUCs of the confidence ROC with theta = "
-            f"{conventions.get('roc_threshold', '?')} px, AUC_opt the mean of per-image optimal "
-            f"AUCs and ratio = AUC_opt / AUC_avr (higher is better, at most 1); a confidence "
-            f"that carries no information has AUC_avr = the mean per-image error rate times the "
-            f"grid's width, 0.95 (`auc_random` in metrics.json). "
-            f"D1: |d - d_gt| > 3 px and > 5 % of d_gt."
+            f"{conventions.get('roc_threshold', '?')} px, AUC_opt the mean of per-image AUCs of "
+            f"the oracle on the same densities and ratio = AUC_opt / AUC_avr (higher is "
+            f"better, at most 1); a confidence that carries no information has AUC_avr = the "
+            f"mean per-image error rate times the width the densities cover (`auc_random` in "
+            f"metrics.json); AUCs {auc_convention}; `auc_opt_closed_form` in metrics.json is "
+            f"the paper's closed-form AUC_opt. D1: |d - d_gt| > 3 px and > 5 % of d_gt."
         )
         lines.append("")
     lines.append(format_table(metrics["models"]))
