@@ -130,8 +130,17 @@ def test_middlebury_scene_filter_and_errors(trees, tmp_path):
     with pytest.raises(ValueError, match="Adirondack/im1.png"):
         Middlebury2014(root)
     (tmp_path / "empty").mkdir()
-    with pytest.raises(FileNotFoundError, match="no samples found"):
+    with pytest.raises(FileNotFoundError, match="holds neither trainingF/ nor scene folders\n"):
         Middlebury2014(tmp_path / "empty")
+
+
+def test_a_middlebury_tree_of_another_resolution_is_named_in_the_error(trees):
+    # a MiddEval3 download of the half size only: resolution F finds nothing, and says why
+    root = trees.middlebury(folder="trainingH")
+    with pytest.raises(FileNotFoundError, match="it holds trainingH: use resolution 'H' or 'Q', "
+                       "or point the root at .*trainingH"):
+        Middlebury2014(root)
+    assert len(Middlebury2014(root, resolution="H")) == len(Middlebury2014(root / "trainingH"))
 
 
 def test_middlebury_size_mismatch_names_files(trees):

@@ -354,6 +354,13 @@ trainingF/ trainingH/ trainingQ/      (or, for resolution "F", the scene folders
                 raise self.missing(f"{base} does not exist")
             base = self.root
         folders = sorted(p.parent for p in base.glob("*/im0.png"))
+        if not folders and base == self.root:
+            # A MiddEval3 download of the half or quarter size only: name what is there.
+            others = [f"training{r}" for r in "HQ" if (self.root / f"training{r}").is_dir()]
+            hint = (f"; it holds {' and '.join(others)}: use resolution 'H' or 'Q', or point "
+                    f"the root at {self.root / others[0]} (scene folders directly)"
+                    if others else "")
+            raise self.missing(f"{base} holds neither trainingF/ nor scene folders{hint}")
         if self.scenes is not None:
             found = {f.name: f for f in folders}
             absent = [s for s in self.scenes if s not in found]
