@@ -70,16 +70,22 @@ def _train_task(task: _Task) -> tuple[str, float]:
 
 
 def _training_seconds(log: Path) -> float:
-    """Time spent in training steps, from the run's own log (steps between two training lines
-    over the logged speed), so that a resumed run reports how long it trained, not its resume."""
-    seconds, previous = 0.0, 0
+    """How long the run trained, from its own log, so that a resumed run reports its training
+    and not only its resume: the wall time of each process's loop up to its last training
+    record, summed over the processes that ran it.
+
+    A record's ``steps_per_s`` is the mean speed since its process started (validation and
+    checkpoints included), so steps over speed is the time since that start. Resumes truncate
+    the log to their step, so a process's records lie between two ``resume`` records.
+    """
+    seconds, start, elapsed = 0.0, 0, 0.0
     for line in log.read_text().splitlines():
         entry = json.loads(line)
-        if entry.get("kind") == "train" and entry.get("steps_per_s"):
-            # steps repeated after a resume from an older checkpoint are counted once
-            seconds += max(0, entry["step"] - previous) / entry["steps_per_s"]
-            previous = max(previous, entry["step"])
-    return round(seconds, 1)
+        if entry.get("kind") == "resume":
+            seconds, start, elapsed = seconds + elapsed, entry["step"], 0.0
+        elif entry.get("kind") == "train" and entry.get("steps_per_s"):
+            elapsed = (entry["step"] - start) / entry["steps_per_s"]
+    return round(seconds + elapsed, 1)
 
 
 def _one_thread() -> None:

@@ -10,7 +10,7 @@ import torch
 from focused_stereo.cli import main
 from focused_stereo.errors import ConfigError
 from focused_stereo.reproduce import ablation_grid
-from focused_stereo.study import run_study, summarize, t_quantile_975
+from focused_stereo.study import _training_seconds, run_study, summarize, t_quantile_975
 
 from focused_loss.functional import DEFAULT_LOGIT_PENALTY as DEFAULT
 
@@ -163,6 +163,20 @@ def test_a_gamma_given_twice_is_refused_before_any_training(tmp_path):
     assert not any(tmp_path.iterdir())
     with pytest.raises(ConfigError, match="gamma 2 is given twice"):  # reproduce's grid too
         ablation_grid([2.0, 0.0, 2.0])
+
+
+def test_training_seconds_sum_each_process_of_a_run(tmp_path):
+    # one process logged step 2 after 4 s and step 4 after 5 s (slow first steps), then was
+    # killed; a second resumed from the checkpoint of step 2 (the resume cut the record of step
+    # 4 from the log) and ran to step 8 in 2 s
+    records = [{"kind": "train", "step": 2, "steps_per_s": 0.5},
+               {"kind": "val", "step": 2, "epe": 1.0},
+               {"kind": "resume", "step": 2},
+               {"kind": "train", "step": 6, "steps_per_s": 4.0},
+               {"kind": "train", "step": 8, "steps_per_s": 3.0}]
+    log = tmp_path / "log.jsonl"
+    log.write_text("".join(json.dumps(r) + "\n" for r in records))
+    assert _training_seconds(log) == 4.0 + 2.0
 
 
 def test_the_centre_of_a_paired_interval_is_the_mean_difference():
