@@ -160,5 +160,7 @@ def test_a_kitti_test_set_leaves_out_the_pairs_a_checkpoint_trained_on(tiny_conf
     other = tiny_config(*kitti, "data.holdout=1")
     assert list(build_test_set("kitti2015", tmp_path, finetuned,
                                trained_by=[finetuned, other]).indices) == [4]
+    with pytest.raises(ConfigError, match="unknown dataset 'kitti2012'"):
+        trained_pairs("kitti2012", pretrained, 5)
     with pytest.raises(DatasetError, match="trained on all 5 pairs of split 'training'"):
         build_test_set("kitti2015", tmp_path, tiny_config(*kitti))  # holdout 0

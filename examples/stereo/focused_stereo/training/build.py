@@ -261,6 +261,13 @@ def available_test_sets() -> list[str]:
     return sorted(_DATASETS)
 
 
+def _test_entry(name: str) -> DatasetEntry:
+    if name not in _DATASETS:
+        known = ", ".join(available_test_sets())
+        raise ConfigError(f"unknown dataset '{name}'; available: {known}")
+    return _DATASETS[name]
+
+
 def settings_of_test_set(name: str, cfg: TrainConfig) -> dict[str, object]:
     """The values of ``cfg`` that the test set of dataset ``name`` is built from
     (:func:`build_test_set`), by ``section.key``; empty for a dataset read as it is.
@@ -268,17 +275,19 @@ def settings_of_test_set(name: str, cfg: TrainConfig) -> dict[str, object]:
     Raises:
         ConfigError: an unknown name.
     """
-    if name not in _DATASETS:
-        known = ", ".join(available_test_sets())
-        raise ConfigError(f"unknown dataset '{name}'; available: {known}")
-    return _DATASETS[name].test_settings(cfg)
+    return _test_entry(name).test_settings(cfg)
 
 
 def trained_pairs(name: str, cfg: TrainConfig, count: int) -> range:
     """The pairs of the test split of dataset ``name`` (``count`` of them) that a run of ``cfg``
     trained on: all but the last ``data.holdout`` when it trained on that very split (KITTI
-    2015's labelled pairs, say), else none."""
-    if cfg.data.dataset != name or cfg.data.train_split != _DATASETS[name].test_split:
+    2015's labelled pairs, say), else none.
+
+    Raises:
+        ConfigError: an unknown name.
+    """
+    split = _test_entry(name).test_split
+    if cfg.data.dataset != name or cfg.data.train_split != split:
         return range(0)
     return range(max(count - cfg.data.holdout, 0))
 
@@ -301,10 +310,7 @@ def build_test_set(
             rejects, or no pair left that was not trained on.
         FileNotFoundError: a root without the dataset's layout.
     """
-    if name not in _DATASETS:
-        known = ", ".join(available_test_sets())
-        raise ConfigError(f"unknown dataset '{name}'; available: {known}")
-    entry = _DATASETS[name]
+    entry = _test_entry(name)
     if entry.needs_root:
         if root is None:
             raise DatasetError(f"dataset '{name}' needs its folder: pass --root DIR")
