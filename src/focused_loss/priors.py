@@ -223,9 +223,14 @@ class BetaPrior(Prior):
     def neg_log_prob(self, confidence: Tensor, *, logits: Tensor | None = None) -> Tensor:
         am1, bm1 = self.alpha - 1.0, self.beta - 1.0
         if logits is not None:
-            log_c = torch.nn.functional.logsigmoid(logits)
-            log_1mc = torch.nn.functional.logsigmoid(-logits)
-            return log_c.mul_(-am1).sub_(log_1mc.mul_(bm1))
+            # A term whose coefficient is 0 is left out, as xlogy does for probabilities: at an
+            # infinite logit it would be 0 * logsigmoid(-inf) = NaN.
+            value = None
+            for coefficient, z in ((am1, logits), (bm1, torch.neg(logits))):
+                if coefficient != 0.0:
+                    term = torch.nn.functional.logsigmoid(z).mul_(-coefficient)
+                    value = term if value is None else value.add_(term)
+            return torch.zeros_like(logits) if value is None else value
         return torch.xlogy(am1, confidence).add_(torch.xlogy(bm1, 1.0 - confidence)).neg_()
 
     def grad_neg_log_prob(self, confidence: Tensor, *, logits: Tensor | None = None) -> Tensor:

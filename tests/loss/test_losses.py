@@ -365,6 +365,34 @@ def test_extreme_logits_are_finite(name, prior):
     assert torch.isfinite(loss) and all(torch.isfinite(g).all() for g in grads)
 
 
+@pytest.mark.parametrize("create_graph", [False, True])
+@pytest.mark.parametrize("name", LOSSES)
+@pytest.mark.parametrize(("beta", "power"), [(BetaPrior(1.0, 1.0), PowerPrior(0.0)),
+                                             (BetaPrior(2.5, 1.0), PowerPrior(1.5))], ids=repr)
+def test_beta_prior_with_a_unit_parameter_is_the_power_prior_at_infinite_logits(
+        beta, power, name, create_graph):
+    # Any logit is a confidence: 0 * logsigmoid(-inf) gave NaN for alpha or beta equal to 1.
+    fn = LOSSES[name][0]
+    inf = math.inf
+    results = []
+    for prior in (beta, power):
+        logits = torch.tensor([inf, -inf, 30.0, -30.0, 0.0], requires_grad=True)
+        pred = torch.zeros(5, requires_grad=True)
+        loss = fn(pred, torch.full((5,), 0.5), logits=logits, prior=prior, reduction="none",
+                  logit_penalty=0.0)
+        grads = torch.autograd.grad(loss.sum(), (pred, logits), create_graph=create_graph)
+        results.append((loss, *grads))
+    for got, want in zip(*results, strict=True):
+        assert not got.isnan().any()
+        torch.testing.assert_close(got, want)
+    # and the mirror image: Beta(1, beta) at l is Power(beta - 1) at -l
+    logits = torch.tensor([inf, -inf, 3.0], requires_grad=True)
+    got = BetaPrior(1.0, 2.5).neg_log_prob(torch.sigmoid(logits), logits=logits)
+    want = PowerPrior(1.5).neg_log_prob(torch.sigmoid(-logits), logits=-logits)
+    torch.testing.assert_close(got, want)
+    torch.testing.assert_close(*(torch.autograd.grad(v.sum(), logits) for v in (got, want)))
+
+
 def test_invalid_targets_never_reach_gradients():
     pred, target, logits, mask = _inputs()
     bad = target.clone()
