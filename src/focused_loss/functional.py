@@ -46,8 +46,9 @@ Implementation notes, shared by every loss here:
   this directive.
 * Double backward (``create_graph=True``, e.g. for a gradient penalty or a meta-learning step)
   works in eager mode: a backward that runs in grad mode recomputes the loss from the saved
-  inputs as a plain composition of torch ops, built on the variance map's ``__call__`` and
-  ``log_b`` and the prior's ``neg_log_prob`` (for the closed-form configuration too), and returns
+  inputs as a plain composition of torch ops, built on the variance map's ``scale_and_log``
+  (``__call__`` and ``log_b`` by default) and the prior's ``neg_log_prob`` (for the closed-form
+  configuration too; from logits both get the exact :math:`1 - c`), and returns
   its autograd gradient, whose graph joins the inputs' own. That one backward costs what the
   unfused composition costs, a forward and a backward with all their full-size intermediates; a
   backward without ``create_graph`` uses the fused gradients only. Its first-order gradient is as
@@ -658,8 +659,8 @@ def _differentiable_loss(
 ) -> Tensor:
     """The fused loss's value as a plain composition of differentiable torch ops.
 
-    It is the formula of record for the generic kernel (the variance map's ``__call__`` and
-    ``log_b``, the prior's ``neg_log_prob``), used for the closed-form configuration too, with the
+    It is the formula of record for the generic kernel (the variance map's ``scale_and_log``,
+    the prior's ``neg_log_prob``), used for the closed-form configuration too, with the
     same sanitising, weights and reduction; a backward in grad mode differentiates it.
     """
     pred, target = pred.to(spec.dtype), target.to(spec.dtype)
@@ -677,17 +678,20 @@ def _differentiable_loss(
         if spec.from_logits:
             logit = confidence_input
             confidence = _sigmoid_accurate_derivatives(logit)
+            # 1 - c without cancellation, as in the kernels, with accurate derivatives too
+            complement = _sigmoid_accurate_derivatives(-logit)
             prior_term = spec.prior.neg_log_prob(confidence, logits=logit)
         else:
             confidence = confidence_input
+            complement = None
             eps = torch.finfo(spec.dtype).eps
             # as in the kernels: finite at c = 0 and 1
             clamped = confidence_input.clamp(eps, 1.0 - eps)
             prior_term = spec.prior.neg_log_prob(clamped)
             logit = torch.logit(clamped)
-        b = spec.variance(confidence)
+        b, log_b = spec.variance.scale_and_log(confidence, complement=complement)
         data = diff.square() / (2.0 * b.square()) if spec.kind == _L2 else diff.abs() / b
-        loss = data + spec.variance.log_b(confidence) + prior_term
+        loss = data + log_b + prior_term
         if spec.logit_penalty != 0.0:
             loss = loss + (0.5 * spec.logit_penalty) * logit.square()
     loss = (loss + spec.constant) * weight
@@ -864,7 +868,7 @@ def _generic_chunk(
         eps = torch.finfo(confidence_input.dtype).eps
         prior_c = confidence_input.clamp(eps, 1.0 - eps)
 
-    log_b, scale, grad_log_b = spec.variance.loss_terms(confidence)
+    log_b, scale, grad_log_b = spec.variance.loss_terms(confidence, complement=complement)
     # scale = 1/b (Laplace) or 1/(2 b^2) (Gauss); power = d log(scale) / d log(1/b)
     power = 2.0 if squared else 1.0
     if squared:

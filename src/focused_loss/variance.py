@@ -12,8 +12,11 @@ generic defaults that you may override with closed forms for speed.
 
 from __future__ import annotations
 
+import functools
+import inspect
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 
 import torch
 from torch import Tensor
@@ -31,13 +34,35 @@ __all__ = [
 ]
 
 
+def _takes_complement(method: Callable[..., object]) -> bool:
+    parameters = inspect.signature(method).parameters.values()
+    return any(p.name == "complement" or p.kind is p.VAR_KEYWORD for p in parameters)
+
+
 class VarianceMap(ABC):
     """Interface of a variance map :math:`c \\mapsto b(c)`, applied elementwise.
 
     The built-in maps compute :meth:`grad_log_b` and :meth:`loss_terms` in closed form for their
     own :math:`b(c)` only: in a subclass they fall back to the generic versions here (autograd
     of :meth:`log_b`), so a subclass that changes the map gets matching gradients.
+
+    From logits the losses also have :math:`1 - c` without cancellation, ``sigmoid(-logits)``
+    (``1 - sigmoid(logits)`` carries the rounding error of :math:`c`, which near :math:`c = 1` is
+    as large as :math:`1 - c`). They pass it as ``complement`` to :meth:`loss_terms` and
+    :meth:`scale_and_log`; the defaults ignore it, and :class:`LinearVariance` uses it.
     """
+
+    def __init_subclass__(cls, **kwargs: object) -> None:
+        super().__init_subclass__(**kwargs)
+        own = cls.__dict__.get("loss_terms")
+        if own is not None and not _takes_complement(own):
+            # An override written before loss_terms took ``complement`` keeps working: it is
+            # called without it.
+            @functools.wraps(own)
+            def loss_terms(self, confidence, *, complement=None):
+                return own(self, confidence)
+
+            cls.loss_terms = loss_terms  # type: ignore[method-assign]
 
     @abstractmethod
     def __call__(self, confidence: Tensor) -> Tensor:
@@ -68,14 +93,28 @@ class VarianceMap(ABC):
             (grad,) = torch.autograd.grad(self.log_b(c).sum(), c)
         return grad
 
-    def loss_terms(self, confidence: Tensor) -> tuple[Tensor, Tensor, Tensor | float]:
+    def loss_terms(
+        self, confidence: Tensor, *, complement: Tensor | None = None
+    ) -> tuple[Tensor, Tensor, Tensor | float]:
         r""":math:`(\log b,\; 1 / b,\; d \log b / dc)` in one call, as the fused losses need them.
 
         The default combines :meth:`log_b` and :meth:`grad_log_b`; override it to share work.
-        The derivative may be a Python float when it is constant.
+        The derivative may be a Python float when it is constant. ``complement`` is
+        :math:`1 - c` computed without cancellation, given with logits; the default ignores it.
         """
         log_b = self.log_b(confidence)
         return log_b, torch.neg(log_b).exp_(), self.grad_log_b(confidence)
+
+    def scale_and_log(
+        self, confidence: Tensor, *, complement: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        r""":math:`(b,\; \log b)` as differentiable tensors: the formula of record that the losses'
+        double backward differentiates (:meth:`loss_terms` holds its closed-form derivative).
+
+        The default is ``(self(confidence), self.log_b(confidence))`` and ignores ``complement``
+        (:math:`1 - c` computed without cancellation, as in :meth:`loss_terms`).
+        """
+        return self(confidence), self.log_b(confidence)
 
 
 class LinearVariance(VarianceMap):
@@ -121,22 +160,38 @@ class LinearVariance(VarianceMap):
     def b_max(self) -> float:
         return self.a
 
-    def __call__(self, confidence: Tensor) -> Tensor:
-        # (a - k) + k (1 - c): 1 - c is exact for c >= 1/2, where a - k c would cancel when b is
-        # much less than a; a - k is taken in double precision.
-        return torch.add(self.b_min, torch.rsub(confidence, 1.0), alpha=self.k)
+    def __call__(self, confidence: Tensor, *, complement: Tensor | None = None) -> Tensor:
+        """:math:`b(c)`; ``complement``, if given, is :math:`1 - c` computed exactly (e.g.
+        ``sigmoid(-logits)``) and is used in place of ``1 - confidence``."""
+        # (a - k) + k (1 - c): a - k c would cancel where b is much less than a; a - k is taken
+        # in double precision. 1 - c from a rounded c is exact for c >= 1/2 but keeps c's
+        # rounding error (at logit 17 in float32 larger than 1 - c itself): the exact
+        # complement, when the caller has it, avoids that.
+        if complement is None:
+            complement = torch.rsub(confidence, 1.0)
+        return torch.add(self.b_min, complement, alpha=self.k)
 
     def grad_log_b(self, confidence: Tensor) -> Tensor:
         if type(self) is not LinearVariance:  # the closed form is of this class's own b(c)
             return super().grad_log_b(confidence)
         return torch.reciprocal(self(confidence)).mul_(-self.k)
 
-    def loss_terms(self, confidence: Tensor) -> tuple[Tensor, Tensor, Tensor | float]:
+    def loss_terms(
+        self, confidence: Tensor, *, complement: Tensor | None = None
+    ) -> tuple[Tensor, Tensor, Tensor | float]:
         if type(self) is not LinearVariance:
             return super().loss_terms(confidence)
-        b = self(confidence)
+        b = self(confidence, complement=complement)
         inv_b = torch.reciprocal(b)
         return b.log_(), inv_b, inv_b * -self.k
+
+    def scale_and_log(
+        self, confidence: Tensor, *, complement: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        if type(self) is not LinearVariance:
+            return super().scale_and_log(confidence)
+        b = self(confidence, complement=complement)
+        return b, torch.log(b)
 
     def __repr__(self) -> str:
         return f"LinearVariance(k={self.k}, a={self.a})"
@@ -197,7 +252,9 @@ class ExponentialVariance(VarianceMap):
             return super().grad_log_b(confidence)
         return torch.full_like(confidence, self._slope)
 
-    def loss_terms(self, confidence: Tensor) -> tuple[Tensor, Tensor, Tensor | float]:
+    def loss_terms(
+        self, confidence: Tensor, *, complement: Tensor | None = None
+    ) -> tuple[Tensor, Tensor, Tensor | float]:
         if type(self) is not ExponentialVariance:
             return super().loss_terms(confidence)
         log_b = self.log_b(confidence)

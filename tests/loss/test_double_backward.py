@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+import torch.nn.functional as F
 from loss_reference import reference_loss
 
 import focused_loss.functional as FF
@@ -232,3 +233,52 @@ def test_first_order_gradient_with_graph_is_accurate_at_saturated_logits(name, c
     (fused,) = torch.autograd.grad(fn(pred, target, **kwargs), logits)
     assert with_graph.requires_grad
     torch.testing.assert_close(with_graph, fused, rtol=1e-5, atol=0.0)
+
+
+def _loss_and_derivatives(fn, pred, logits, second_order):
+    """The per-element loss, its gradients, and (second_order) those of each gradient's sum."""
+    loss = fn(pred, logits)
+    g_pred, g_logits = torch.autograd.grad(loss.sum(), (pred, logits), create_graph=second_order)
+    out = [loss, g_pred, g_logits]
+    if second_order:
+        for g in (g_pred, g_logits):
+            out += torch.autograd.grad(g.sum(), (pred, logits), retain_graph=True,
+                                       allow_unused=True, materialize_grads=True)
+    return out
+
+
+@pytest.mark.parametrize("above_k", [1e-4, 1e-6])
+@pytest.mark.parametrize(("prior", "create_graph"), [
+    (BetaPrior(2.0, 1.0), False),  # the generic kernel
+    (BetaPrior(2.0, 1.0), True),
+    (PowerPrior(1.0), True),  # the closed form's configuration, recomputed for double backward
+], ids=repr)
+@pytest.mark.parametrize("name", LOSSES)
+def test_every_path_keeps_its_accuracy_when_b_min_is_far_below_b_max(
+        name, prior, create_graph, above_k):
+    """b = (a - k) + k (1 - c) from the exact 1 - c = sigmoid(-l), as in the closed-form kernel.
+    From 1 - sigmoid(l) instead, the rounding of c near 1 (logit 17 in float32) was 4e-3 relative
+    at a = k + 1e-4, and up to 94 % at a = k + 1e-6, in the loss and every derivative."""
+    fn, squared = LOSSES[name]
+    k = 1.0 if squared else 4.0
+    a = k + above_k
+    target = torch.ones(6)
+
+    def loss32(pred, logits):
+        return fn(pred, target, logits=logits, variance=LinearVariance(k=k, a=a), prior=prior,
+                  reduction="none", logit_penalty=0.0)
+
+    def exact64(pred, logits):  # BetaPrior(2, 1) is PowerPrior(1): -log c
+        b = (a - k) + k * torch.sigmoid(-logits)
+        d = pred - target.double()
+        data = d.square() / (2.0 * b.square()) if squared else d.abs() / b
+        return data + torch.log(b) - F.logsigmoid(logits)
+
+    logits = torch.tensor([10.0, 12.0, 14.0, 15.0, 16.0, 17.0], requires_grad=True)
+    pred = torch.zeros(6, requires_grad=True)
+    got = _loss_and_derivatives(loss32, pred, logits, create_graph)
+    want = _loss_and_derivatives(
+        exact64, pred.detach().double().requires_grad_(True),
+        logits.detach().double().requires_grad_(True), create_graph)
+    for g, w in zip(got, want, strict=True):  # want has the second order too
+        torch.testing.assert_close(g.double(), w, rtol=1e-5, atol=0.0)

@@ -8,7 +8,14 @@ import pytest
 import torch
 
 import focused_loss.functional as FF
-from focused_loss import BetaPrior, ExponentialVariance, LinearVariance, PowerPrior, UniformPrior
+from focused_loss import (
+    BetaPrior,
+    ExponentialVariance,
+    LinearVariance,
+    PowerPrior,
+    UniformPrior,
+    VarianceMap,
+)
 
 
 class _DoubledPower(PowerPrior):
@@ -95,3 +102,34 @@ def test_a_logit_past_the_exp_cap_keeps_the_scale_at_or_above_its_minimum():
     # 1 / b with b at most a rounding above b_min = 1, never below it
     assert float(pred.grad.max()) <= 1.0
     torch.testing.assert_close(pred.grad, torch.ones(2001), rtol=3e-7, atol=0)
+
+
+class _OwnTerms(VarianceMap):
+    """b = 2 - c with its own loss_terms, written before loss_terms took ``complement``."""
+
+    b_min, b_max = 1.0, 2.0
+
+    def __call__(self, confidence):
+        return 2.0 - confidence
+
+    def loss_terms(self, confidence):
+        b = self(confidence)
+        return b.log(), b.reciprocal(), -b.reciprocal()
+
+
+@pytest.mark.parametrize("from_logits", [True, False])
+def test_a_map_whose_loss_terms_predates_the_complement_still_works(from_logits):
+    # From logits the losses pass the exact 1 - c; a loss_terms without the argument is called
+    # without it.
+    logits = torch.tensor([-3.0, 0.0, 2.0, 20.0])
+    terms = _OwnTerms().loss_terms(torch.sigmoid(logits), complement=torch.sigmoid(-logits))
+    torch.testing.assert_close(terms[1], 1.0 / (2.0 - torch.sigmoid(logits)))
+    pred = torch.zeros(4, dtype=torch.float64, requires_grad=True)
+    confidence_input = (logits.double() if from_logits else torch.sigmoid(logits.double()))
+    confidence_input.requires_grad_(True)
+    fused = _gradients(FF.focused_l1_loss, pred, torch.ones(4, dtype=torch.float64),
+                       confidence_input, from_logits, False, variance=_OwnTerms())
+    of_record = _gradients(FF.focused_l1_loss, pred, torch.ones(4, dtype=torch.float64),
+                           confidence_input, from_logits, True, variance=_OwnTerms())
+    for a, b in zip(fused, of_record, strict=True):
+        torch.testing.assert_close(a, b)
