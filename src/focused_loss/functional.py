@@ -126,8 +126,10 @@ def reduce_loss(
         \text{sum} = \sum_i w_i \ell_i, \qquad \text{none} = (w_i \ell_i)_i.
 
     When every weight is zero (an empty mask) "mean" returns 0 with zero, finite gradients rather
-    than :math:`0/0`. No host synchronisation happens. The focused losses apply exactly this
-    reduction inside their fused kernel (so that the per-element map need not be stored);
+    than :math:`0/0`. For "mean", float weights are first divided by their largest, which leaves
+    the mean unchanged and keeps it finite for any finite weights, however tiny or large. No host
+    synchronisation happens. The focused losses apply exactly this reduction inside their fused
+    kernel (so that the per-element map need not be stored);
     ``reduce_loss(loss(..., reduction="none"), weight, "mean", weighted=True)`` equals
     ``loss(..., reduction="mean")`` when ``weight`` is the loss's own weight: its mask (1 if none)
     where the target is finite, 0 where it is NaN or infinite.
@@ -164,6 +166,13 @@ def reduce_loss(
         broadcastable("reduce_loss", "weight", weight, loss.shape, to="loss")
         if not torch.compiler.is_compiling():
             _validate_values("reduce_loss", None, weight, arg="weight")
+    if weight is not None and weight.is_floating_point() and reduction == "mean":
+        # The mean does not depend on the weights' scale: divided by the largest, its sums and
+        # 1 / count stay finite and normal for any finite weights (see _weight_scale).
+        scale = _weight_scale(weight)
+        weight = weight.to(torch.promote_types(weight.dtype, loss.dtype)) / scale
+        if weighted:
+            loss = loss / scale
     if weight is not None and not weighted:
         # A zero weight drops its element even where the loss is NaN (0 * NaN would be NaN).
         loss = torch.where(weight != 0, loss * weight, 0.0)
@@ -177,6 +186,18 @@ def reduce_loss(
     count = weight.sum(dtype=total.dtype) * (loss.numel() // max(weight.numel(), 1))
     # An empty mask gives 0 / 1 = 0 instead of 0 / 0, without a data-dependent branch.
     return total / torch.where(count > 0, count, torch.ones_like(count))
+
+
+def _weight_scale(weight: Tensor) -> Tensor:
+    """The largest of non-negative float weights (1 if all are 0), detached: a weighted mean does
+    not depend on the weights' scale, and divided by it its weighted sums and 1 / total weight
+    stay finite and normal for any finite weights (in float32, weights of 1e-40 made 1 / total
+    overflow, and of 3e37 the weighted sums; subnormal weights also round the weighted terms).
+    Its gradient is unchanged as well, so the scale is a constant. No host synchronisation."""
+    if weight.numel() == 0:
+        return weight.new_ones(())
+    top = weight.detach().amax()
+    return torch.where(top > 0, top, 1.0)
 
 
 def focused_l1_loss(
@@ -420,6 +441,18 @@ def _focused(
     return _FusedFocusedLoss.apply(pred, target, confidence_input, mask, spec)
 
 
+def _kernel_mask(mask: Tensor | None, spec: _KernelSpec) -> Tensor | None:
+    """The mask as the fused kernel and its recomputation weigh with it: a bool mask as given;
+    float weights in the computation's dtype, for "mean" divided by their largest
+    (:func:`_weight_scale`)."""
+    if mask is None or mask.dtype == torch.bool:
+        return mask
+    if spec.reduction == "mean":  # in the wider dtype: no weight rounds to 0 or loses digits
+        mask = mask.to(torch.promote_types(mask.dtype, spec.dtype))
+        mask = mask / _weight_scale(mask)
+    return mask.to(spec.dtype)
+
+
 def _must_save(ctx: object, op: object, *args: object, **kwargs: object) -> CheckpointPolicy:
     return CheckpointPolicy.MUST_SAVE
 
@@ -502,8 +535,7 @@ class _FusedFocusedLoss(torch.autograd.Function):
         pred, target = pred.to(spec.dtype), target.to(spec.dtype)
         if confidence_input is not None:
             confidence_input = confidence_input.to(spec.dtype)
-        if mask is not None and mask.dtype != torch.bool:
-            mask = mask.to(spec.dtype)
+        mask = _kernel_mask(mask, spec)
         shape = pred.shape
         need_pred = spec.grad_enabled and (ctx.needs_input_grad[0] or ctx.needs_input_grad[1])
         need_confidence_grad = (
@@ -665,6 +697,7 @@ def _differentiable_loss(
     """
     pred, target = pred.to(spec.dtype), target.to(spec.dtype)
     valid = target.abs() < math.inf  # False for NaN and +-inf
+    mask = _kernel_mask(mask, spec)
     if mask is None:
         weight = valid.to(spec.dtype)
     else:

@@ -18,6 +18,7 @@ from ._checks import (
     tensor_parameter,
     tensor_values,
 )
+from .functional import _weight_scale
 
 __all__ = ["MultiScaleLoss", "ScaleTerm", "downsample_target"]
 
@@ -161,19 +162,22 @@ def _downsample(
         coarse_weight = weight
         coarse = clean
     else:
+        # The weighted averages do not depend on the weights' scale; divided by the largest
+        # weight their sums stay finite and normal (see _weight_scale).
+        unit = weight / _weight_scale(weight) if mask is not None and mask.is_floating_point() \
+            else weight
         factor = _padded_grid_factor(target.shape[-2:], size)
         if factor is None:
-            numerator = F.adaptive_avg_pool2d(clean * weight, size)
-            denominator = F.adaptive_avg_pool2d(weight, size)
+            numerator = F.adaptive_avg_pool2d(clean * unit, size)
+            denominator = F.adaptive_avg_pool2d(unit, size)
             coarse_weight = F.adaptive_max_pool2d(weight, size)
             scale = target.shape[-1] / size[1]
         else:
             # Zero-weight padding up to whole blocks, exactly like the network's own padding.
             pad = (0, size[1] * factor - target.shape[-1], 0, size[0] * factor - target.shape[-2])
-            padded_weight = F.pad(weight, pad)
-            numerator = F.avg_pool2d(F.pad(clean * weight, pad), factor)
-            denominator = F.avg_pool2d(padded_weight, factor)
-            coarse_weight = F.max_pool2d(padded_weight, factor)
+            numerator = F.avg_pool2d(F.pad(clean * unit, pad), factor)
+            denominator = F.avg_pool2d(F.pad(unit, pad), factor)
+            coarse_weight = F.max_pool2d(F.pad(weight, pad), factor)
             scale = factor
         coarse = numerator / torch.where(denominator > 0, denominator, 1.0)
         if divide_by_scale:

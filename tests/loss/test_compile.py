@@ -90,6 +90,20 @@ def test_compiled_once_and_equal_to_eager(case):
     assert counter.frame_count == 1
 
 
+@pytest.mark.parametrize("scale", [1e-45, 3e37])
+@pytest.mark.parametrize("case", ["focused_l1_logits", "focused_l2_confidence", "masked_l1"])
+def test_compiled_weighted_mean_does_not_depend_on_the_weights_scale(case, scale):
+    # Weights of 1e-45 rounded every weighted term, and of 3e37 overflowed the weighted sums.
+    model = CASES[case]()
+    compiled = torch.compile(model, backend=CompileCounter(), fullgraph=True)
+    image, target, mask = _batch(0)
+    got, got_grads = _loss_and_grads(compiled, (image, target, mask * torch.tensor(scale)))
+    want, want_grads = _loss_and_grads(model, (image, target, mask))
+    torch.testing.assert_close(got, want)
+    for a, b in zip(got_grads, want_grads, strict=True):
+        torch.testing.assert_close(a, b)
+
+
 def test_new_shapes_compile_at_most_once_more():
     # After the first new shape Dynamo marks sizes dynamic; nothing in the loss may then
     # specialise on the element count (as a chunk loop would), so a third shape reuses it.

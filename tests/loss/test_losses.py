@@ -229,6 +229,50 @@ def test_float_weights_weigh_mean():
     torch.testing.assert_close(mean, (none * weight).sum() / weight.sum())
 
 
+MEAN_CASES = {
+    "closed": lambda p, t, c, **kw: FF.focused_l1_loss(p, t, logits=c, **kw),
+    "generic": lambda p, t, c, **kw: FF.focused_l2_loss(p, t, logits=c, prior=BetaPrior(2.0, 3.0),
+                                                        **kw),
+    "confidence": lambda p, t, c, **kw: FF.focused_l1_loss(p, t, torch.sigmoid(c), **kw),
+    "masked_l1": lambda p, t, c, **kw: FF.masked_l1_loss(p, t, **kw) + 0.0 * c.sum(),
+}
+
+
+@pytest.mark.parametrize("create_graph", [False, True])
+@pytest.mark.parametrize("scale", [1e-40, 1e-45, 1e37, 3e37])
+@pytest.mark.parametrize("case", MEAN_CASES)
+def test_a_weighted_mean_does_not_depend_on_the_weights_scale(case, scale, create_graph):
+    # In float32, 1 / total weight overflowed for 17 weights of 1e-40 (subnormal), the weighted
+    # sums for 1e37, and weights of 1e-45 rounded every weighted term and gradient.
+    fn = MEAN_CASES[case]
+    gen = torch.Generator().manual_seed(4)
+    pred = (10 * torch.randn(3, 8, generator=gen)).requires_grad_(True)
+    target = 10 * torch.randn(3, 8, generator=gen)
+    logits = (2 * torch.randn(3, 8, generator=gen)).requires_grad_(True)
+    pattern = torch.rand(3, 8, generator=gen) > 0.3
+
+    def mean_and_grads(loss):
+        return loss, *torch.autograd.grad(loss, (pred, logits), create_graph=create_graph)
+
+    want = mean_and_grads(fn(pred, target, logits, mask=pattern))
+    weights = pattern * torch.tensor(scale)
+    got = mean_and_grads(fn(pred, target, logits, mask=weights))
+    reduced = mean_and_grads(FF.reduce_loss(fn(pred, target, logits, reduction="none"), weights))
+    for g, r, w in zip(got, reduced, want, strict=True):
+        torch.testing.assert_close(g, w)
+        torch.testing.assert_close(r, w)  # the shared reduction weighs alike
+
+
+@pytest.mark.parametrize("scale", [1e37, 3e37])
+def test_reduce_loss_of_a_weighted_map_stays_finite_for_large_weights(scale):
+    # Each weighted term is finite, their sum over 16 elements was not.
+    loss = torch.arange(1.0, 5.0).repeat(4).requires_grad_(True)
+    weight = torch.full((16,), scale)
+    mean = FF.reduce_loss(loss * weight, weight, weighted=True)
+    torch.testing.assert_close(mean, torch.tensor(2.5))
+    torch.testing.assert_close(torch.autograd.grad(mean, loss)[0], torch.full((16,), 1 / 16))
+
+
 def test_broadcast_confidence_for_multichannel_target():
     pred, target, logits, mask = _inputs(shape=(2, 2, 6, 5), conf_shape=(2, 1, 6, 5))
     mask = mask[:, :1]

@@ -313,3 +313,30 @@ def test_unordered_weights_are_refused(weights):
 def test_the_loss_must_be_callable():
     with pytest.raises(TypeError, match="loss must be a loss module or function, got 'focused'"):
         MultiScaleLoss("focused", weights=[1.0])
+
+
+@pytest.mark.parametrize("scale", [1e-41, 1e-45, 1e37, 3e37])
+@pytest.mark.parametrize("loss", [FocusedL1(), MaskedL1()], ids=["focused_l1", "masked_l1"])
+def test_uniform_weights_of_any_scale_are_a_bool_mask(loss, scale):
+    # The coarse averages and the losses' means do not depend on the weights' scale; in float32
+    # tiny weights made the losses' 1 / total weight inf, large ones the pooled sums inf / NaN.
+    target, pattern = _sparse_target()
+    gen = torch.Generator().manual_seed(1)
+    sizes = [(8, 12), (4, 6), (3, 5)]  # exact, padded network grid, adaptive cells
+    preds = [torch.randn(2, 1, *size, generator=gen).requires_grad_(True) for size in sizes]
+    logits = [torch.randn(2, 1, *size, generator=gen).requires_grad_(True) for size in sizes]
+    weights = pattern * torch.tensor(scale)
+    ms = MultiScaleLoss(loss, [1.0, 0.5, 0.25])
+    results = []
+    for mask in (pattern, weights):
+        value = ms(preds, target, logits=logits if isinstance(loss, FocusedL1) else None,
+                   mask=mask)
+        leaves = preds + logits if isinstance(loss, FocusedL1) else preds
+        results.append((value, *torch.autograd.grad(value, leaves)))
+    for got, want in zip(results[1], results[0], strict=True):
+        torch.testing.assert_close(got, want)
+    for size in sizes[1:]:
+        want_target, valid = downsample_target(target, pattern, size)
+        coarse, coarse_weight = downsample_target(target, weights, size)
+        torch.testing.assert_close(coarse, want_target)
+        torch.testing.assert_close(coarse_weight, valid * torch.tensor(scale))
