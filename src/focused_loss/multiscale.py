@@ -164,8 +164,8 @@ def _downsample(
     else:
         # The weighted averages do not depend on the weights' scale; divided by the largest
         # weight their sums stay finite and normal (see _weight_scale).
-        unit = weight / _weight_scale(weight) if mask is not None and mask.is_floating_point() \
-            else weight
+        scaled = mask is not None and mask.is_floating_point()
+        unit = weight / _weight_scale(weight) if scaled else weight
         factor = _padded_grid_factor(target.shape[-2:], size)
         if factor is None:
             numerator = F.adaptive_avg_pool2d(clean * unit, size)

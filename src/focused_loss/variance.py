@@ -12,11 +12,8 @@ generic defaults that you may override with closed forms for speed.
 
 from __future__ import annotations
 
-import functools
-import inspect
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Callable
 
 import torch
 from torch import Tensor
@@ -34,11 +31,6 @@ __all__ = [
 ]
 
 
-def _takes_complement(method: Callable[..., object]) -> bool:
-    parameters = inspect.signature(method).parameters.values()
-    return any(p.name == "complement" or p.kind is p.VAR_KEYWORD for p in parameters)
-
-
 class VarianceMap(ABC):
     """Interface of a variance map :math:`c \\mapsto b(c)`, applied elementwise.
 
@@ -51,18 +43,6 @@ class VarianceMap(ABC):
     as large as :math:`1 - c`). They pass it as ``complement`` to :meth:`loss_terms` and
     :meth:`scale_and_log`; the defaults ignore it, and :class:`LinearVariance` uses it.
     """
-
-    def __init_subclass__(cls, **kwargs: object) -> None:
-        super().__init_subclass__(**kwargs)
-        own = cls.__dict__.get("loss_terms")
-        if own is not None and not _takes_complement(own):
-            # An override written before loss_terms took ``complement`` keeps working: it is
-            # called without it.
-            @functools.wraps(own)
-            def loss_terms(self, confidence, *, complement=None):
-                return own(self, confidence)
-
-            cls.loss_terms = loss_terms  # type: ignore[method-assign]
 
     @abstractmethod
     def __call__(self, confidence: Tensor) -> Tensor:
@@ -100,7 +80,8 @@ class VarianceMap(ABC):
 
         The default combines :meth:`log_b` and :meth:`grad_log_b`; override it to share work.
         The derivative may be a Python float when it is constant. ``complement`` is
-        :math:`1 - c` computed without cancellation, given with logits; the default ignores it.
+        :math:`1 - c` computed without cancellation, given with logits (as to a prior's
+        ``loss_terms``); an override takes it too, and may ignore it, as the default does.
         """
         log_b = self.log_b(confidence)
         return log_b, torch.neg(log_b).exp_(), self.grad_log_b(confidence)

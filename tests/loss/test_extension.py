@@ -105,22 +105,21 @@ def test_a_logit_past_the_exp_cap_keeps_the_scale_at_or_above_its_minimum():
 
 
 class _OwnTerms(VarianceMap):
-    """b = 2 - c with its own loss_terms, written before loss_terms took ``complement``."""
+    """b = 2 - c with its own loss_terms, which ignores ``complement``."""
 
     b_min, b_max = 1.0, 2.0
 
     def __call__(self, confidence):
         return 2.0 - confidence
 
-    def loss_terms(self, confidence):
+    def loss_terms(self, confidence, *, complement=None):
         b = self(confidence)
         return b.log(), b.reciprocal(), -b.reciprocal()
 
 
 @pytest.mark.parametrize("from_logits", [True, False])
-def test_a_map_whose_loss_terms_predates_the_complement_still_works(from_logits):
-    # From logits the losses pass the exact 1 - c; a loss_terms without the argument is called
-    # without it.
+def test_a_map_with_its_own_loss_terms_matches_the_formula_of_record(from_logits):
+    # From logits the losses pass the exact 1 - c, which this map's loss_terms ignores.
     logits = torch.tensor([-3.0, 0.0, 2.0, 20.0])
     terms = _OwnTerms().loss_terms(torch.sigmoid(logits), complement=torch.sigmoid(-logits))
     torch.testing.assert_close(terms[1], 1.0 / (2.0 - torch.sigmoid(logits)))
