@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 from hypothesis import example, given
@@ -16,7 +18,10 @@ from focused_loss import (
     UniformPrior,
     optimal_confidence,
 )
+from focused_loss.functional import _linear_power
 from focused_loss.optimum import _numeric
+from focused_loss.priors import resolve as resolve_prior
+from focused_loss.variance import resolve as resolve_variance
 
 
 def _loss_at(error: torch.Tensor, c: torch.Tensor, vmap, prior, penalty=0.0) -> torch.Tensor:
@@ -25,6 +30,161 @@ def _loss_at(error: torch.Tensor, c: torch.Tensor, vmap, prior, penalty=0.0) -> 
         torch.zeros_like(error), error, c, variance=vmap, prior=prior, reduction="none",
         logit_penalty=penalty,
     )
+
+
+def _loss_from_logits(error, z, vmap, prior, penalty) -> torch.Tensor:
+    """Per-element focused L1 at logit z, as the library computes it from logits (float64)."""
+    error, z = torch.broadcast_tensors(error.double(), z.double())
+    value = FF.focused_l1_loss(torch.zeros_like(error), error, logits=z, variance=vmap,
+                               prior=prior, reduction="none", logit_penalty=penalty)
+    return torch.where(torch.isnan(value), math.inf, value)
+
+
+def _optimal_logit(error, variance="linear", prior="power", logit_penalty=0.003):
+    """The logit whose sigmoid optimal_confidence returns."""
+    vmap, prior = resolve_variance(variance), resolve_prior(prior)
+    if logit_penalty == 0.0 and _linear_power(vmap, prior) is not None:  # the closed form
+        return torch.logit(optimal_confidence(error, variance=vmap, prior=prior,
+                                              logit_penalty=0.0))
+    return _numeric(error.abs(), vmap, prior, logit_penalty)
+
+
+_BRUTE_FORCE: dict[tuple[str, str, float], torch.Tensor] = {}
+
+
+def _brute_force_at_errors(vmap, prior, penalty) -> torch.Tensor:
+    """_brute_force at _ERRORS, once per case for the two tests that use it."""
+    key = (repr(vmap), repr(prior), penalty)
+    if key not in _BRUTE_FORCE:
+        _BRUTE_FORCE[key] = _brute_force(_ERRORS, vmap, prior, penalty)
+    return _BRUTE_FORCE[key]
+
+
+def _brute_force(error, vmap, prior, penalty, reach=1e7):
+    """The minimising logit by brute force in float64: a dense grid of 40001 logits in
+    [-reach, reach] (sinh-spaced), then four zooms of 1001 points around the best. +-inf where
+    the grid's end is as low as the best (the loss falls, or stays level, towards c = 1 or 0)."""
+    error = error.double()
+    u = math.asinh(reach)
+    grid = torch.sinh(torch.linspace(-u, u, 40001, dtype=torch.float64))
+    values = _loss_from_logits(error[:, None], grid, vmap, prior, penalty)
+    i = values.argmin(dim=1)
+    lowest = values.min(dim=1).values
+    at_top, at_bottom = values[:, -1] <= lowest, values[:, 0] <= lowest
+    i = torch.where(at_top, grid.numel() - 1, torch.where(at_bottom, 0, i))
+    at_end = at_top | at_bottom
+    lo, hi = grid[(i - 1).clamp(min=0)], grid[(i + 1).clamp(max=grid.numel() - 1)]
+    t = torch.linspace(0.0, 1.0, 1001, dtype=torch.float64)
+    for _ in range(4):
+        points = lo[:, None] + (hi - lo)[:, None] * t
+        j = _loss_from_logits(error[:, None], points, vmap, prior, penalty).argmin(dim=1)
+        best = points.gather(1, j[:, None]).squeeze(1)
+        lo, hi = best - (hi - lo) / 1000, best + (hi - lo) / 1000
+    return torch.where(at_end, torch.sign(grid[i]) * math.inf, best)
+
+
+_ERRORS = torch.tensor([0, 0.1, 0.5, 1, 1.5, 2, 3, 4, 5, 7, 10, 20, 50, 1e3, 1e6]).double()
+_MAPS = [LinearVariance(4.0, 5.0), ExponentialVariance(1.0, 5.0)]
+_PRIORS = [
+    BetaPrior(3.0, 0.7), BetaPrior(0.5, 2.0), BetaPrior(0.7, 0.7), BetaPrior(1.0, 0.5),
+    BetaPrior(0.5, 1.0), BetaPrior(2.0, 2.0), BetaPrior(1.0, 3.0), BetaPrior(1.0, 1.0),
+    BetaPrior(2.0, 1.0), PowerPrior(1.0), UniformPrior(),
+]
+
+
+@pytest.mark.parametrize("penalty", [0.0, 0.003, 0.05])
+@pytest.mark.parametrize("prior", _PRIORS, ids=repr)
+@pytest.mark.parametrize("vmap", _MAPS, ids=repr)
+def test_optimum_is_the_brute_force_minimum_over_logits(vmap, prior, penalty):
+    # A Beta prior with alpha or beta < 1 pulls the optimal logit far beyond where c rounds to 1
+    # (logit 100 for beta = 0.7 at the default ridge): a search over c in [0, 1] stopped at the
+    # grid point 127 / 128 there, and for e = 10 took a local minimum inside.
+    if penalty == 0.0 and isinstance(prior, BetaPrior) and prior.alpha < 1 and prior.beta < 1:
+        pytest.skip("the loss falls to -inf at both ends")
+    z_ref = _brute_force_at_errors(vmap, prior, penalty)
+    c_ref = torch.sigmoid(z_ref)
+    for dtype in (torch.float64, torch.float32):
+        e = _ERRORS.to(dtype)
+        c = optimal_confidence(e, variance=vmap, prior=prior, logit_penalty=penalty)
+        assert c.dtype == dtype
+        torch.testing.assert_close(c.double(), c_ref, atol=1e-6, rtol=0.0)
+    # A tiny c* is told apart by its loss: e.g. BetaPrior(0.5, 2) at e = 1 had c = 3.4e-11 and
+    # loss -9.37, where c = 1e-72 (logit -166.7) gives -39.86.
+    inside = (c_ref > 0) & (c_ref < 1)
+    c = optimal_confidence(_ERRORS.double(), variance=vmap, prior=prior, logit_penalty=penalty)
+    inside &= (c > 0) & (c < 1)
+    at_c = _loss_from_logits(_ERRORS[inside], torch.logit(c[inside]), vmap, prior, penalty)
+    at_ref = _loss_from_logits(_ERRORS[inside], z_ref[inside], vmap, prior, penalty)
+    assert torch.all(at_c <= at_ref + 1e-9 * (1.0 + at_ref.abs()))
+
+
+@pytest.mark.parametrize("penalty", [0.0, 0.003, 0.05])
+@pytest.mark.parametrize("prior", _PRIORS, ids=repr)
+@pytest.mark.parametrize("vmap", _MAPS, ids=repr)
+def test_optimal_logit_has_the_brute_force_minimum_loss(vmap, prior, penalty):
+    if penalty == 0.0 and isinstance(prior, BetaPrior) and prior.alpha < 1 and prior.beta < 1:
+        pytest.skip("the loss falls to -inf at both ends")
+    reach = 1e7  # the limits c = 1 and 0 are valued at these logits, the brute force's reach
+    z_ref = _brute_force_at_errors(vmap, prior, penalty)
+    at_ref = _loss_from_logits(_ERRORS, z_ref.clamp(-reach, reach), vmap, prior, penalty)
+    for dtype, gap in ((torch.float64, 1e-12), (torch.float32, 1e-9)):
+        options = dict(variance=vmap, prior=prior, logit_penalty=penalty)
+        z = _optimal_logit(_ERRORS.to(dtype), **options)
+        c = optimal_confidence(_ERRORS.to(dtype), **options)
+        torch.testing.assert_close(torch.sigmoid(z), c)
+        # The limit c = 1 or 0 exactly where the brute force runs off to the grid's end.
+        assert torch.equal(z[z_ref.isinf()].double(), z_ref[z_ref.isinf()])
+        at_z = _loss_from_logits(_ERRORS, z.double().clamp(-reach, reach), vmap, prior, penalty)
+        excess = (at_z - at_ref) / (1.0 + at_ref.abs())
+        assert torch.all(excess <= gap)
+        both = z_ref.isfinite() & z.isfinite()  # else a plateau out to the limit
+        torch.testing.assert_close(z[both].double(), z_ref[both], atol=1e-3, rtol=1e-5)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_beta_prior_below_one_pulls_the_logit_beyond_where_c_rounds(dtype):
+    # The audit's cases: the old search returned 0.9921875 (losses -1.37, 0.57, 5.55), beaten
+    # even at c = 1 - 2**-24 (-4.58, -2.58, 5.42); the minimum is at logit (1 - beta) / lambda.
+    prior, e = BetaPrior(3.0, 0.7), torch.tensor([0.0, 2.0, 10.0], dtype=dtype)
+    z = _optimal_logit(e, prior=prior)
+    torch.testing.assert_close(z, torch.full_like(e, 100.0), atol=1e-4, rtol=0.0)
+    assert optimal_confidence(e, prior=prior).tolist() == [1.0, 1.0, 1.0]
+    near_one = torch.full_like(e, math.log(2.0**24 - 1.0))
+    assert torch.all(_loss_from_logits(e, z, "linear", prior, 0.003)
+                     < _loss_from_logits(e, near_one, "linear", prior, 0.003) - 0.1)
+    # alpha < 1 on the other side: -(1 - alpha) / lambda
+    z = _optimal_logit(torch.tensor([1.0], dtype=dtype), prior=BetaPrior(0.5, 2.0))
+    torch.testing.assert_close(z, torch.tensor([-0.5 / 0.003], dtype=dtype), atol=1e-3, rtol=0)
+
+
+def test_without_the_ridge_a_prior_below_one_gives_the_end():
+    e = torch.tensor([0.0, 3.0, 30.0], dtype=torch.float64)
+    for prior, end in ((BetaPrior(3.0, 0.7), 1.0), (BetaPrior(0.5, 2.0), 0.0)):
+        c = optimal_confidence(e, prior=prior, logit_penalty=0.0)
+        z = _optimal_logit(e, prior=prior, logit_penalty=0.0)
+        assert c.tolist() == [end] * 3
+        assert z.tolist() == [math.inf if end else -math.inf] * 3
+
+
+def test_power_and_uniform_priors_give_what_they_gave():
+    # float64 results of the search in c (before the search moved to logits), e = 0.3, 2, 5, 20
+    e = torch.tensor([0.3, 2.0, 5.0, 20.0], dtype=torch.float64)
+    before = {
+        ("linear", 0.003, "uniform"): [0.99435537, 0.74567207, 0.09876487, 0.00629305],
+        ("linear", 0.003, 1.0): [0.99566298, 0.88868075, 0.62436464, 0.25070039],
+        ("linear", 0.003, 2.0): [0.99645231, 0.94014625, 0.73138223, 0.37328555],
+        ("exponential", 0.003, "uniform"): [0.98817065, 0.56802966, 0.05730771, 0.00349785],
+        ("exponential", 0.003, 1.0): [0.99300164, 0.88566893, 0.50108021, 0.15211236],
+        ("exponential", 0.003, 2.0): [0.99493127, 0.97848807, 0.65794974, 0.25000697],
+        ("exponential", 0.0, "uniform"): [1.0, 0.56932346, 0.0, 0.0],
+        ("exponential", 0.0, 1.0): [1.0, 0.89648625, 0.5010855, 0.15140687],
+        ("exponential", 0.0, 2.0): [1.0, 1.0, 0.65867116, 0.2496372],
+    }
+    for (vmap, penalty, gamma), expected in before.items():
+        prior = UniformPrior() if gamma == "uniform" else PowerPrior(gamma)
+        c = optimal_confidence(e, variance=vmap, prior=prior, logit_penalty=penalty)
+        torch.testing.assert_close(c, torch.tensor(expected, dtype=torch.float64),
+                                   atol=1e-7, rtol=0.0)
 
 
 def test_paper_section_3_4_values():
@@ -89,7 +249,7 @@ def test_numeric_solver_agrees_with_closed_form(gamma):
     vmap, prior = LinearVariance(4.0, 5.0), PowerPrior(gamma)
     e = torch.linspace(0.0, 20.0, 41, dtype=torch.float64)
     torch.testing.assert_close(
-        _numeric(e, vmap, prior, 0.0),
+        torch.sigmoid(_numeric(e, vmap, prior, 0.0)),
         optimal_confidence(e, variance=vmap, prior=prior, logit_penalty=0.0),
         atol=1e-6, rtol=0,
     )
