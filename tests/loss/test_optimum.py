@@ -90,17 +90,20 @@ _PRIORS = [
     BetaPrior(0.5, 1.0), BetaPrior(2.0, 2.0), BetaPrior(1.0, 3.0), BetaPrior(1.0, 1.0),
     BetaPrior(2.0, 1.0), PowerPrior(1.0), UniformPrior(),
 ]
+# Every map, prior and penalty but a Beta prior with both parameters below 1 and no ridge, whose
+# loss falls to -inf at both ends: it has no minimum.
+_CASES = [
+    pytest.param(vmap, prior, penalty, id=f"{vmap!r}-{prior!r}-{penalty}")
+    for vmap in _MAPS for prior in _PRIORS for penalty in (0.0, 0.003, 0.05)
+    if not (penalty == 0.0 and isinstance(prior, BetaPrior) and prior.alpha < 1 and prior.beta < 1)
+]
 
 
-@pytest.mark.parametrize("penalty", [0.0, 0.003, 0.05])
-@pytest.mark.parametrize("prior", _PRIORS, ids=repr)
-@pytest.mark.parametrize("vmap", _MAPS, ids=repr)
+@pytest.mark.parametrize(("vmap", "prior", "penalty"), _CASES)
 def test_optimum_is_the_brute_force_minimum_over_logits(vmap, prior, penalty):
     # A Beta prior with alpha or beta < 1 pulls the optimal logit far beyond where c rounds to 1
     # (logit 100 for beta = 0.7 at the default ridge): a search over c in [0, 1] stopped at the
     # grid point 127 / 128 there, and for e = 10 took a local minimum inside.
-    if penalty == 0.0 and isinstance(prior, BetaPrior) and prior.alpha < 1 and prior.beta < 1:
-        pytest.skip("the loss falls to -inf at both ends")
     z_ref = _brute_force_at_errors(vmap, prior, penalty)
     c_ref = torch.sigmoid(z_ref)
     for dtype in (torch.float64, torch.float32):
@@ -118,12 +121,8 @@ def test_optimum_is_the_brute_force_minimum_over_logits(vmap, prior, penalty):
     assert torch.all(at_c <= at_ref + 1e-9 * (1.0 + at_ref.abs()))
 
 
-@pytest.mark.parametrize("penalty", [0.0, 0.003, 0.05])
-@pytest.mark.parametrize("prior", _PRIORS, ids=repr)
-@pytest.mark.parametrize("vmap", _MAPS, ids=repr)
+@pytest.mark.parametrize(("vmap", "prior", "penalty"), _CASES)
 def test_optimal_logit_has_the_brute_force_minimum_loss(vmap, prior, penalty):
-    if penalty == 0.0 and isinstance(prior, BetaPrior) and prior.alpha < 1 and prior.beta < 1:
-        pytest.skip("the loss falls to -inf at both ends")
     reach = 1e7  # the limits c = 1 and 0 are valued at these logits, the brute force's reach
     z_ref = _brute_force_at_errors(vmap, prior, penalty)
     at_ref = _loss_from_logits(_ERRORS, z_ref.clamp(-reach, reach), vmap, prior, penalty)
