@@ -76,7 +76,7 @@ def test_halves_merge_to_whole(pair, how):
 
 
 def test_states_are_the_evaluators_sums_reduced_by_sum(tm):
-    from torchmetrics.utilities.data import dim_zero_max, dim_zero_sum
+    from torchmetrics.utilities.data import dim_zero_sum
 
     metric, evaluator = tm.ConfidenceAUC(), ConfidenceEvaluator()
     config = evaluator._config()
@@ -84,8 +84,8 @@ def test_states_are_the_evaluators_sums_reduced_by_sum(tm):
     settings = {f"setting_{name}" for name in config}
     assert set(metric.metric_state) == sums | settings
     assert all(metric._reductions[name] is dim_zero_sum for name in sums)
-    # the settings are constant states, equal on every rank
-    assert all(metric._reductions[name] is dim_zero_max for name in settings)
+    # the settings are constant states, which must be equal on every rank
+    assert all(metric._reductions[name] is tm._same_everywhere for name in settings)
 
 
 def test_a_collection_keeps_metrics_with_other_settings_apart(tm):
@@ -117,6 +117,51 @@ def test_merge_refuses_other_settings(tm):
     second.update(confidence, error, mask)
     with pytest.raises(ValueError, match="threshold"):
         first.merge_state(second)
+    # as a plain dict of states, and as a sync across processes reduces them
+    with pytest.raises(ValueError, match="different settings cannot be merged"):
+        first.merge_state(second.metric_state)
+    with pytest.raises(ValueError, match="different settings cannot be merged"):
+        first._reduce_states(second.metric_state)
+
+
+@pytest.mark.filterwarnings("ignore:The ``compute`` method .* before the ``update``")
+def test_a_loaded_state_of_other_settings_is_refused_on_compute(tm):
+    confidence, error, mask = _batch(1)
+    first, second = tm.ConfidenceAUC(threshold=1.0), tm.ConfidenceAUC(threshold=2.0)
+    for metric in (first, second):
+        metric.persistent(True)
+    second.update(confidence, error, mask)
+    first.load_state_dict(second.state_dict())
+    with pytest.raises(ValueError, match="setting 'threshold' differs"):
+        first.compute()
+
+
+@pytest.mark.parametrize("cast", [
+    lambda m: m.to(dtype=torch.bfloat16),  # what a Trainer(precision="bf16-true") does
+    lambda m: m.to(torch.float16),
+    lambda m: m.set_dtype(torch.float32),
+    lambda m: m.half(),
+])
+def test_dtype_casts_leave_the_float64_sums_alone(pair, cast):
+    make_metric, make_evaluator, data = pair
+    metric, evaluator = make_metric(), make_evaluator()
+    cast(metric)
+    assert all(getattr(metric, name).dtype == torch.float64 for name in metric._defaults)
+    big = [x.repeat(1, 1, 40, 40) for x in data]  # 6 images of 480 x 480: counts beyond 2**8
+    metric.update(*big)
+    evaluator.update(*big)
+    assert _floats(metric.compute()) == pytest.approx(evaluator.scalars(), rel=1e-12, abs=1e-15)
+
+
+def test_forward_on_a_batch_without_a_valid_pixel_keeps_the_earlier_sums(pair):
+    make_metric, make_evaluator, data = pair
+    metric, evaluator = make_metric(), make_evaluator()
+    metric.update(*data)
+    evaluator.update(*data)
+    empty = (*data[:2], torch.zeros_like(data[2]))
+    with pytest.raises(RuntimeError, match="no"), pytest.warns(RuntimeWarning, match="skipped"):
+        metric(*empty)
+    assert _floats(metric.compute()) == pytest.approx(evaluator.scalars(), rel=1e-12, abs=1e-15)
 
 
 @pytest.mark.filterwarnings("ignore:The ``compute`` method .* before the ``update``")

@@ -6,11 +6,17 @@ summed float64 state tensors as its own states with ``dist_reduce_fx="sum"``, so
 syncs, merges and resets them, and it delegates ``update`` and ``compute`` to the evaluator, which
 stays the one formula of record. ``compute()`` returns only scalar tensors, so
 ``self.log_dict(metric.compute())`` works in a ``LightningModule``.
+
+The states keep their dtype through every move: a half-precision ``Trainer`` (``precision=
+"bf16-true"``) converts modules with ``.to(dtype)``, which would round the float64 sums and
+counts (160000 pixels counted as 159744). Their settings must agree wherever they are merged:
+in ``merge_state``, across processes (a rank with another threshold raises instead of being
+averaged in) and on ``compute()`` (after a ``load_state_dict``).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, Generic, TypeVar
 
 import torch
@@ -23,6 +29,15 @@ from focused_loss.metrics.evaluators import ConfidenceEvaluator, RegressionEvalu
 __all__ = ["ConfidenceAUC", "RegressionMetrics"]
 
 _Evaluator = TypeVar("_Evaluator", bound=_SummedState)
+
+
+def _same_everywhere(values: Tensor) -> Tensor:
+    """The reduction of a setting over the states merged or gathered (stacked on dim 0): their
+    common value; states under other settings must not be added up."""
+    if not bool((values == values[:1]).all()):
+        raise ValueError(f"metric states with different settings cannot be merged: "
+                         f"{values.tolist()}")
+    return values[0]
 
 
 class _EvaluatorMetric(Metric, Generic[_Evaluator]):
@@ -43,7 +58,7 @@ class _EvaluatorMetric(Metric, Generic[_Evaluator]):
         # only in a setting (e.g. the threshold) would otherwise be merged into one.
         for name, value in evaluator._config().items():
             self.add_state(f"setting_{name}", default=value.to(torch.float64),
-                           dist_reduce_fx="max")
+                           dist_reduce_fx=_same_everywhere)
 
     def _bound(self) -> _Evaluator:
         """The evaluator, working on this metric's current state tensors.
@@ -56,14 +71,38 @@ class _EvaluatorMetric(Metric, Generic[_Evaluator]):
 
     def compute(self) -> dict[str, Tensor]:
         """The evaluator's :meth:`~ConfidenceEvaluator.scalars`, as float64 scalar tensors."""
+        # The settings states, e.g. from a loaded state_dict, must be the evaluator's own.
+        self._evaluator._check_config({name.removeprefix("setting_"): getattr(self, name)
+                                       for name in self._defaults if name.startswith("setting_")})
         return {key: torch.tensor(value, dtype=torch.float64, device=self.device)
                 for key, value in self._bound().scalars().items()}
 
     def merge_state(self, incoming_state: dict[str, Any] | Metric) -> None:
-        # torchmetrics compares only the classes; sums under other settings must not be added
+        # torchmetrics compares only the classes; a dict's settings meet _same_everywhere
         if isinstance(incoming_state, _EvaluatorMetric):
             self._evaluator._check_config(incoming_state._evaluator._config())
         super().merge_state(incoming_state)
+
+    def forward(self, *args: Any, **kwargs: Any) -> Any:
+        # torchmetrics' forward resets the states to compute the batch's own value and adds the
+        # earlier sums back afterwards; a batch whose compute() raises (no valid pixel) would
+        # lose them. That batch adds nothing, so the earlier states are put back.
+        saved = {name: getattr(self, name) for name in self._defaults}
+        count = self._update_count
+        try:
+            return super().forward(*args, **kwargs)
+        except RuntimeError:
+            for name, value in saved.items():
+                setattr(self, name, value)
+            self._update_count = count
+            raise
+
+    def _apply(self, fn: Callable[[Tensor], Tensor], exclude_state: Sequence[str] = "") -> Any:
+        def same_dtype(tensor: Tensor) -> Tensor:  # moves apply, dtype casts do not
+            moved = fn(tensor)
+            return moved if moved.dtype == tensor.dtype else tensor.to(moved.device)
+
+        return super()._apply(same_dtype, exclude_state)
 
 
 class ConfidenceAUC(_EvaluatorMetric[ConfidenceEvaluator]):
