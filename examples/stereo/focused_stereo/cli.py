@@ -117,6 +117,13 @@ def _logging_to_stderr(level: int) -> Iterator[None]:
         package.propagate = saved[1]
 
 
+def _out_of_memory(error: BaseException) -> bool:
+    """A request for more memory than the machine has (the GPU's, or the CPU allocator's):
+    the input's size, not a bug."""
+    return isinstance(error, torch.OutOfMemoryError) or (
+        isinstance(error, RuntimeError) and "can't allocate memory" in str(error))
+
+
 def _interrupted(error: BaseException) -> bool:
     """Ctrl-C, or an error raised while handling it: torch.save, interrupted, raises
     ``RuntimeError: [enforce fail at inline_container.cc]`` with the interrupt as its context."""
@@ -323,7 +330,7 @@ def _predict(args: argparse.Namespace) -> int:
     device = resolve_device(args.device, what="--device")
     # Loaded on the CPU, then moved: torch.load reports any failure as an unreadable checkpoint.
     model = load_model(args.checkpoint)[0].to(device)
-    resolution = parse_resolution(args.resolution) if args.resolution else None
+    resolution = parse_resolution(args.resolution) if args.resolution is not None else None
     if not model.confidence:
         logger.warning("this model has no confidence heads (baseline); no confidence map "
                        "written")
@@ -614,6 +621,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if _interrupted(error):
             print(f"{command}: interrupted", file=sys.stderr)
             return 130
+        if _out_of_memory(error):
+            _report(command, UserError(
+                f"out of memory ({_message(error).strip().splitlines()[0]}); a smaller "
+                "--resolution or batch needs less"))
+            return 2
         if not isinstance(error, (UserError, OSError)):
             raise  # a bug: its traceback is what to report
         _report(command, error)

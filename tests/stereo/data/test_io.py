@@ -146,6 +146,11 @@ def test_kitti_writer_zeroes_invalid_and_rejects_out_of_range(tmp_path):
         write_kitti_disparity(tmp_path / "b.png", np.array([[300.0]]))
     with pytest.raises(ValueError, match="must lie in"):
         write_kitti_disparity(tmp_path / "c.png", np.array([[0.001]]))  # would read as invalid
+    # a mask of another shape with as many elements was reshaped into a scrambled pattern
+    for shape in ((4, 3), (12,)):
+        with pytest.raises(ValueError, match="does not match the disparity's"):
+            write_kitti_disparity(tmp_path / "d.png", np.ones((3, 4)), valid=np.ones(shape, bool))
+    write_kitti_disparity(tmp_path / "e.png", np.ones((3, 4)), valid=np.ones((1, 3, 4), bool))
 
 
 def test_kitti_rejects_8bit_and_truncated(tmp_path):

@@ -22,6 +22,13 @@ def make_sample(height=8, width=12, seed=0):
     return StereoSample(left, right, disparity, valid, meta)
 
 
+@pytest.mark.parametrize("transform", [T.RandomCrop, T.Resize])
+@pytest.mark.parametrize("size", [(0, 0), (5, 0), (-2, 7)])
+def test_an_empty_or_negative_size_is_refused(transform, size):
+    with pytest.raises(ValueError, match="size must be a positive"):
+        transform(size)
+
+
 def test_random_crop_same_window_everywhere_and_deterministic():
     sample = make_sample()
     crop = T.RandomCrop((5, 7))

@@ -195,3 +195,29 @@ def test_other_runtime_errors_keep_their_traceback(tmp_path, monkeypatch):
     monkeypatch.setattr(torch, "save", failing_save)
     with pytest.raises(RuntimeError, match="a bug"):
         main(_train_args(tmp_path / "r"))
+
+
+@pytest.mark.parametrize("error", [
+    RuntimeError("[enforce fail at alloc_cpu.cpp:119] data. DefaultCPUAllocator: can't allocate "
+                 "memory: you tried to allocate 480000000000 bytes."),
+    torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 20.00 GiB"),
+])
+def test_running_out_of_memory_is_one_line(run, tmp_path, capsys, monkeypatch, error):
+    # e.g. predict --resolution 100000x100000: the input's size, not a bug
+    import focused_stereo.evaluation.predict as predict
+
+    def too_large(*args, **kwargs):
+        raise error
+
+    monkeypatch.setattr(predict, "predict_many", too_large)
+    line = _error_line(capsys, "predict", [
+        "predict", "--checkpoint", str(run / "checkpoints" / "last.pt"), "a.png", "b.png",
+        "--out", str(tmp_path / "o")])
+    assert "out of memory (" in line and "a smaller --resolution or batch needs less" in line
+
+
+def test_an_empty_resolution_is_refused_not_ignored(run, tmp_path, capsys):
+    line = _error_line(capsys, "predict", [
+        "predict", "--checkpoint", str(run / "checkpoints" / "last.pt"), "a.png", "b.png",
+        "--resolution", "", "--out", str(tmp_path / "o")])
+    assert "resolution '': expected HEIGHTxWIDTH" in line

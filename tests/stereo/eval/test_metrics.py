@@ -167,6 +167,19 @@ def test_the_auc_convention_is_the_users_choice(stub_checkpoints, convention, wi
         _stub_evaluation(stub_checkpoints, target, disparity, confidence, auc_convention="trapz")
 
 
+@pytest.mark.filterwarnings("ignore:.*without a valid pixel skipped:RuntimeWarning")
+def test_a_test_set_without_valid_ground_truth_is_a_dataset_error(stub_checkpoints):
+    from focused_stereo.errors import DatasetError
+
+    target, disparity, confidence = _errors_and_confidence()
+    stub_checkpoints({"m.pt": (disparity, confidence)})
+    image = torch.zeros(3, *target.shape[-2:])
+    invalid = torch.zeros_like(target[0], dtype=torch.bool)  # e.g. a KITTI map of zeros
+    dataset = [StereoSample(image, image, target[0], invalid, {"name": "s"})]
+    with pytest.raises(DatasetError, match="none of its 1 test pairs has a valid ground-truth"):
+        evaluate({"m": "m.pt"}, dataset, dataset_name="kitti2015", device="cpu", progress=False)
+
+
 def test_auc_random_is_what_an_uninformative_confidence_scores(stub_checkpoints):
     target, disparity, _ = _errors_and_confidence()
     entry = _stub_evaluation(stub_checkpoints, target, disparity, torch.full_like(target, 0.5))

@@ -58,6 +58,36 @@ def test_globs_and_folders_pair_in_sorted_order(scenes, tmp_path):
         find_pairs(str(scenes / "*" / "im0.png"), str(scenes / "*" / "*.png"))
 
 
+def test_pairs_that_cannot_be_a_stereo_pair_are_refused_or_flagged(scenes, caplog):
+    with pytest.raises(UserError, match="is given as both the left and the right image"):
+        find_pairs(str(scenes / "a"), str(scenes / "a"))  # im0/im1 in one folder: a mistake
+    # a scene missing one view shifts the sorted lists: b's left would meet c's right
+    _image(scenes.parent / "mixed" / "a" / "im0.png", 7)
+    _image(scenes.parent / "mixed" / "a" / "im1.png", 8)
+    _image(scenes.parent / "mixed" / "b" / "im0.png", 9)
+    _image(scenes.parent / "mixed" / "c" / "im1.png", 10)
+    with caplog.at_level(logging.WARNING, logger="focused_stereo.evaluation.predict"):
+        find_pairs(str(scenes.parent / "mixed" / "*" / "im0.png"),
+                   str(scenes.parent / "mixed" / "*" / "im1.png"))
+    assert "sit in different folders of their trees (b, c)" in caplog.text
+    # a folder named like an image is not one
+    (scenes / "a" / "x.png").mkdir()
+    assert [p.name for p in find_pairs(str(scenes / "a"), str(scenes / "b"))[0]] == [
+        "im0.png", "im0.png"]
+
+
+def test_pair_list_encodings(scenes):
+    listing = scenes / "pairs.txt"
+    listing.write_bytes(b"\xef\xbb\xbfa/im0.png a/im1.png\n")  # a UTF-8 byte-order mark
+    assert read_pair_list(listing) == [(scenes / "a" / "im0.png", scenes / "a" / "im1.png")]
+    listing.write_bytes(b"\xff\xfea/im0.png a/im1.png\n")
+    with pytest.raises(UserError, match="is not UTF-8 text"):
+        read_pair_list(listing)
+    listing.write_text("a/im0.png a/im0.png\n")
+    with pytest.raises(UserError, match="both the left and the right"):
+        read_pair_list(listing)
+
+
 def test_pair_list_is_relative_to_its_folder(scenes):
     listing = scenes / "pairs.txt"
     listing.write_text("# left right\na/im0.png a/im1.png\n\n'b/im0.png' \"b/im1.png\"  # b\n")
@@ -84,6 +114,12 @@ def test_predict_many_writes_each_pair_in_its_scene_folder(scenes, tmp_path):
     assert confidence.shape == (1, 24, 40) and 0 <= confidence.min() <= confidence.max() <= 1
     gray = np.asarray(Image.open(files.confidence_png), dtype=np.float32) / 255
     np.testing.assert_allclose(gray, confidence[0].numpy(), atol=1 / 255)
+    # a baseline predicted into the same folder leaves no confidence map beside its disparity
+    baseline = DispFullNet(width=0.0625, max_displacement=4, confidence=False).eval()
+    again = predict_many(baseline, pairs, tmp_path / "out", progress=False)
+    assert again[0].confidence_png is None
+    assert sorted(p.name for p in (tmp_path / "out" / "a").iterdir()) == [
+        "im0_disparity.pfm", "im0_disparity.png", "im0_disparity_16bit.png"]
 
 
 def test_equal_names_in_one_folder_are_refused(scenes, tmp_path):

@@ -1,6 +1,7 @@
 """Table layout, atomic writers, oracle ROC, colour maps, resolution parsing and rescaling."""
 
 import json
+import warnings
 
 import numpy as np
 import pytest
@@ -40,6 +41,12 @@ def test_table_has_the_papers_columns_and_dashes_for_missing_values():
                         "| 0.0700 |")
     assert lines[3].startswith("| focused γ=0 | 0 | 0.0106 | 0.0478 | 0.2218 | - | 1.4436 |")
     assert len(lines) == 4
+
+
+def test_a_row_name_cannot_open_a_column_or_end_the_row():
+    lines = format_table({"a|b\nc": {"epe": 1.0, "d1_all": 0.1}}).splitlines()
+    assert len(lines) == 3 and lines[2].startswith("| a\\|b c | - |")
+    assert lines[2].replace("\\|", "").count("|") == lines[0].count("|")
 
 
 def test_kitti_columns_appear_with_d1_bg_fg():
@@ -88,6 +95,9 @@ def test_colour_maps():
     assert rgb[0, 2].tolist() == [0, 0, 0]  # invalid pixels are black
     assert rgb[0, 1].sum() > rgb[0, 0].sum()  # larger disparity is brighter in magma
     assert confidence_to_gray(torch.tensor([[0.0, 0.5, 1.0]])).tolist() == [[0, 128, 255]]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # numpy warns when it casts a NaN
+        assert confidence_to_gray(torch.tensor([[float("nan"), 1.0]])).tolist() == [[0, 255]]
 
 
 def test_plots_write_pngs(tmp_path):
@@ -103,9 +113,13 @@ def test_plots_write_pngs(tmp_path):
 
 def test_parse_resolution_is_height_by_width():
     assert parse_resolution("576x960") == (576, 960)
-    for bad in ("960", "ax3", "0x5", "-1x4"):
+    for bad in ("960", "ax3", "0x5", "-1x4", ""):
         with pytest.raises(UserError, match="HEIGHTxWIDTH"):
             parse_resolution(bad)
+    assert parse_resolution("64x64") == (64, 64)
+    for small in ("1x1", "32x960"):  # less than a pixel at the network's 1/64 scale
+        with pytest.raises(UserError, match="each side must be at least 64"):
+            parse_resolution(small)
 
 
 def test_resized_disparity_scales_with_the_width():

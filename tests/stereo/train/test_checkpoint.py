@@ -205,6 +205,18 @@ def test_weights_for_another_model_configuration(straight_run, tmp_path):
     assert str(path) in str(info.value)
 
 
+def test_a_model_this_version_cannot_build_names_the_checkpoint(straight_run, tmp_path):
+    _, result = straight_run
+    state = _editable(result.checkpoint)
+    state["config"]["model"]["name"] = "resnet"
+    path = tmp_path / "resnet.pt"
+    atomic_save(state, path)
+    with pytest.raises(CheckpointError) as info:
+        load_model(path)
+    assert _one_line(info.value) == (f"{path}: unknown model.name 'resnet'; available: "
+                                     "dispfullnet")
+
+
 def test_non_finite_weights_are_refused_by_name(straight_run, tmp_path):
     # Such a model predicts NaN: evaluate failed deep in its metrics, predict wrote NaN files.
     _, result = straight_run

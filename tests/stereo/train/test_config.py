@@ -126,6 +126,15 @@ def test_unknown_preset_lists_the_available_ones():
     assert all(name in message for name in available_presets())
 
 
+def test_a_yaml_syntax_error_gives_its_line_and_column_on_one_line(tmp_path):
+    path = tmp_path / "bad.yaml"
+    path.write_text("loss:\n  gamma: [1, 2\n")
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert str(info.value) == (f"{path}: not a readable YAML config (line 3, column 1: expected "
+                               "',' or ']', but got '<stream end>' while parsing a flow sequence)")
+
+
 def test_yaml_file_with_unknown_key_names_file_and_key(tmp_path):
     path = tmp_path / "bad.yaml"
     path.write_text("model:\n  widht: 0.5\n")

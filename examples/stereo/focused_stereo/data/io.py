@@ -148,7 +148,10 @@ def read_png_array(path: PathLike) -> np.ndarray:
 def read_image(path: PathLike) -> torch.Tensor:
     """Read an image as RGB float32 ``[3, H, W]`` in [0, 1] (grey and 16-bit images included).
 
-    Float images (mode ``F``, e.g. float TIFF) keep their values, which must lie in [0, 1].
+    Grey 16-bit and 32-bit integer images keep their precision (divided by 65535); colour ones
+    with 16 bits per channel come at the 8 bits Pillow decodes them to. Float images (mode ``F``,
+    e.g. float TIFF) keep their values, which must lie in [0, 1]. An EXIF orientation tag is
+    not applied: the two views of a rectified pair must keep their pixel grid.
     """
     path = Path(path)
     image = _open_image(path)
@@ -209,6 +212,9 @@ def write_kitti_disparity(
         mask_in = (
             valid.detach().cpu().numpy() if isinstance(valid, torch.Tensor) else np.asarray(valid)
         )
+        if mask_in.shape not in (array.shape, (1, *array.shape)):  # a reshape would scramble it
+            raise ValueError(f"KITTI valid mask of shape {mask_in.shape} does not match the "
+                             f"disparity's {array.shape}")
         mask &= mask_in.reshape(array.shape).astype(bool)
     raw = np.zeros(array.shape, dtype=np.int64)
     raw[mask] = np.rint(array[mask] * _KITTI_SCALE).astype(np.int64)

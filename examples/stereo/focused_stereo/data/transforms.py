@@ -72,16 +72,25 @@ class Compose:
 _NO_MATCH_KEYS = ("occluded", "out_of_frame")
 
 
+def _positive_size(what: str, size: tuple[int, int]) -> tuple[int, int]:
+    """``(height, width)`` as ints; ValueError unless both are positive (an empty output)."""
+    height, width = int(size[0]), int(size[1])
+    if height <= 0 or width <= 0:
+        raise ValueError(f"{what} size must be a positive [height, width], got {list(size)}")
+    return height, width
+
+
 class RandomCrop:
     """Crop the same random ``(height, width)`` window from both views and all per-pixel maps.
 
     The no-match maps ``meta["occluded"]`` and ``meta["out_of_frame"]``, where present, also gain
     the pixels whose match ``x - d`` falls outside ``[0, width - 1]`` of the cropped right view.
-    Raises ValueError when the sample is smaller than the crop.
+    Raises ValueError when the size is not positive (an empty crop), and when the sample is
+    smaller than the crop.
     """
 
     def __init__(self, size: tuple[int, int], *, generator: torch.Generator | None = None) -> None:
-        self.size = (int(size[0]), int(size[1]))
+        self.size = _positive_size("crop", size)
         self.generator = generator
 
     def __call__(
@@ -125,7 +134,9 @@ class PhotometricAugment:
         brightness, contrast, gamma, colour: magnitudes in [0, 1).
         noise: largest noise standard deviation.
         asymmetric: draw separate parameters for the right view (stereo matchers must cope with
-            views that differ photometrically); False applies the left view's draw to both.
+            views that differ photometrically); False applies the left view's parameters to
+            both, noise level included, while each view still gets its own noise field (sensor
+            noise is not shared between two cameras).
         generator: default generator when none is passed at the call.
     """
 
@@ -223,7 +234,7 @@ class Resize:
     """
 
     def __init__(self, size: tuple[int, int]) -> None:
-        self.size = (int(size[0]), int(size[1]))
+        self.size = _positive_size("resize", size)
 
     def __call__(
         self, sample: StereoSample, *, generator: torch.Generator | None = None

@@ -276,6 +276,10 @@ def evaluate(
                            title=str(sample.meta.get("name", index)))
                 panels.append(f"panels/{name}")
         _merge_across_ranks(rows, ctx, device)
+        # Every row sees the same ground truth; without a valid pixel no metric exists.
+        if not float(next(iter(rows.values())).disparity.state_dict()["num_images"]):
+            raise DatasetError(f"dataset '{dataset_name}': none of its {count} test pairs has a "
+                               "valid ground-truth pixel")
         metrics = _metrics(rows, dataset_name=dataset_name, resolution=resolution,
                            threshold=threshold, convention=auc_convention,
                            fraction=ensemble_fraction)

@@ -208,7 +208,8 @@ def save_panel(
 
 
 def confidence_to_gray(confidence: Tensor | np.ndarray) -> np.ndarray:
-    """Confidence in [0,1] as an 8-bit grey image (dark = low confidence), ``uint8 [H,W]``."""
-    array = np.clip(_to_numpy_2d(confidence), 0.0, 1.0)
+    """Confidence in [0,1] as an 8-bit grey image (dark = low confidence), ``uint8 [H,W]``; a
+    NaN confidence is drawn as 0."""
+    array = np.clip(np.nan_to_num(_to_numpy_2d(confidence), nan=0.0), 0.0, 1.0)
     return (array * 255.0 + 0.5).astype(np.uint8)
 

@@ -43,10 +43,15 @@ _IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".ppm", ".bmp", ".tif", ".tiff", ".w
 _KITTI_RANGE = (1 / 256, 65535 / 256)
 
 
+# The smallest size the networks run at: DispFullNet's coarsest scale is 1/64.
+_MIN_RESOLUTION = 64
+
+
 def parse_resolution(text: str) -> tuple[int, int]:
     """``"576x960"`` -> ``(576, 960)``: HEIGHTxWIDTH, the order of every size in this project.
 
-    (The paper writes width first: its "960x576" is ``576x960`` here.)
+    (The paper writes width first: its "960x576" is ``576x960`` here.) Each side is at least 64,
+    the factor of DispFullNet's coarsest scale: a smaller input holds less than one pixel there.
     """
     height, sep, width = text.lower().partition("x")
     try:
@@ -55,6 +60,9 @@ def parse_resolution(text: str) -> tuple[int, int]:
         size = (0, 0)
     if not sep or min(size) <= 0:
         raise UserError(f"resolution {text!r}: expected HEIGHTxWIDTH, e.g. 576x960")
+    if min(size) < _MIN_RESOLUTION:
+        raise UserError(f"resolution {text!r}: each side must be at least {_MIN_RESOLUTION} "
+                        "(the network's coarsest scale is 1/64)")
     return size
 
 
@@ -141,7 +149,8 @@ def predict_files(
       ``[1, 65535]`` (every predicted pixel is valid; 0, KITTI's "invalid", only where the
       prediction is not finite);
     - for a model with confidence, ``<stem>_confidence.png`` (8-bit grey, 255 = confidence 1)
-      and ``<stem>_confidence.pfm`` (float32 in ``[0, 1]``).
+      and ``<stem>_confidence.pfm`` (float32 in ``[0, 1]``); for one without, such files left
+      by an earlier prediction into ``out_dir`` are removed.
     """
     left, right = _read(left_path, "left"), _read(right_path, "right")
     if left.shape != right.shape:
@@ -170,6 +179,9 @@ def predict_files(
         confidence = prediction.confidence[0, 0].float().cpu()
         save_png(files.confidence_png, confidence_to_gray(confidence))
         write_pfm(files.confidence_pfm, confidence)
+    else:  # an earlier model's maps beside this one's disparity would read as this model's
+        for stale in (f"{stem}_confidence.png", f"{stem}_confidence.pfm"):
+            (out_dir / stale).unlink(missing_ok=True)
     return files
 
 
@@ -177,7 +189,8 @@ def _images(spec: str, what: str) -> list[Path]:
     """A file (existing or not: reading it reports a missing one), a folder's images, or a glob."""
     path = Path(spec)
     if path.is_dir():
-        found = sorted(p for p in path.iterdir() if p.suffix.lower() in _IMAGE_SUFFIXES)
+        found = sorted(p for p in path.iterdir()
+                       if p.suffix.lower() in _IMAGE_SUFFIXES and p.is_file())
         if not found:
             raise UserError(f"{what}: no images in folder {spec}")
         return found
@@ -197,7 +210,25 @@ def find_pairs(left: str, right: str) -> list[tuple[Path, Path]]:
     if len(lefts) != len(rights):
         raise UserError(f"{len(lefts)} left images ({left}) but {len(rights)} right images "
                         f"({right}); pairs are matched in sorted order")
-    return list(zip(lefts, rights, strict=True))
+    pairs = _checked_pairs(list(zip(lefts, rights, strict=True)))
+    # Sorted lists line up only when each pair's images sit at the same place in their trees
+    # (scene/im0.png with scene/im1.png): a scene missing one view shifts every later pair.
+    places = [[Path(os.path.relpath(p.parent, os.path.commonpath([q.parent for q in side])))
+               for p in side] for side in (lefts, rights)]
+    for (left_file, right_file), a, b in zip(pairs, *places, strict=True):
+        if a != b:
+            logger.warning("pair %s, %s: the images sit in different folders of their trees "
+                           "(%s, %s); sorted lists may not line up", left_file, right_file, a, b)
+            break
+    return pairs
+
+
+def _checked_pairs(pairs: list[tuple[Path, Path]]) -> list[tuple[Path, Path]]:
+    """Refuses a pair whose two views are one file (e.g. LEFT and RIGHT the same folder)."""
+    for left, right in pairs:
+        if os.path.abspath(left) == os.path.abspath(right):
+            raise UserError(f"{left} is given as both the left and the right image")
+    return pairs
 
 
 def read_pair_list(path: Path) -> list[tuple[Path, Path]]:
@@ -206,8 +237,13 @@ def read_pair_list(path: Path) -> list[tuple[Path, Path]]:
     path = Path(path)
     if not path.is_file():
         raise UserError(f"pair list not found: {path}")
+    try:  # utf-8-sig: the byte-order mark that Notepad writes is not part of the first path
+        text = path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError as error:
+        raise UserError(f"pair list {path} is not UTF-8 text ({error.reason} at byte "
+                        f"{error.start})") from None
     pairs = []
-    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+    for number, line in enumerate(text.splitlines(), start=1):
         try:
             fields = shlex.split(line, comments=True)
         except ValueError as error:  # an unclosed quote
@@ -219,7 +255,7 @@ def read_pair_list(path: Path) -> list[tuple[Path, Path]]:
         pairs.append((path.parent / fields[0], path.parent / fields[1]))
     if not pairs:
         raise UserError(f"pair list {path} has no pairs")
-    return pairs
+    return _checked_pairs(pairs)
 
 
 def _output_dirs(lefts: Sequence[Path], out_dir: Path) -> list[Path]:

@@ -66,7 +66,8 @@ def format_table(models: Mapping[str, Mapping]) -> str:
     lines = ["| " + " | ".join(header for header, _ in columns) + " |",
              "|" + "|".join("---" for _ in columns) + "|"]
     for name, entry in models.items():
-        cells = [name, _gamma_cell(entry.get("gamma"))]
+        # A "|" in a row's name (--name) would open a column; a line break would end the row.
+        cells = [" ".join(name.split()).replace("|", "\\|"), _gamma_cell(entry.get("gamma"))]
         cells += [_metric_cell(entry.get(key)) for _, key in columns[2:]]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

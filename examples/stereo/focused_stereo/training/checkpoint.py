@@ -407,8 +407,9 @@ def load_model(
             the loss needs confidence heads) must be the checkpoint's.
 
     Raises:
-        CheckpointError: missing or corrupt file, weights that do not fit the configuration
-            stored with them or are not finite, or a configuration other than ``expected``.
+        CheckpointError: missing or corrupt file, a configuration this version cannot build,
+            weights that do not fit the configuration stored with them or are not finite, or a
+            configuration other than ``expected``.
     """
     # build imports the model and the datasets; only loading a model needs them.
     from focused_stereo.training.build import build_model, uses_confidence
@@ -425,7 +426,10 @@ def load_model(
                 f"{path}: checkpoint made for another model configuration "
                 f"({'; '.join(differences)})"
             )
-    model = build_model(cfg)
+    try:
+        model = build_model(cfg)
+    except ConfigError as error:  # e.g. a model name this version does not know
+        raise CheckpointError(f"{path}: {error}") from None
     load_state_into(model, state["model"], path)
     if isinstance(map_location, (str, torch.device)):
         model.to(map_location)

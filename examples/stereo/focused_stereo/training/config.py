@@ -551,6 +551,11 @@ def load_config(name_or_path: str | Path, overrides: Sequence[str] = ()) -> Trai
         data = _read_yaml(path.read_text()) or {}
     except ConfigError as error:
         raise ConfigError(f"{path}: {error}") from None
+    except yaml.MarkedYAMLError as error:  # where, on one line: PyYAML's message spans several
+        mark = error.problem_mark
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
+        raise ConfigError(f"{path}: not a readable YAML config ({where}{error.problem}"
+                          f"{f' {error.context}' if error.context else ''})") from None
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as error:
         raise ConfigError(f"{path}: not a readable YAML config ({error})".splitlines()[0]) from None
     if not isinstance(data, dict):
