@@ -222,6 +222,7 @@ def run_reproduce(
 
     Raises:
         UserError: ``paper`` without ``root`` or without a GPU; an unknown preset.
+        ConfigError: a gamma given twice (:func:`gamma_names`).
         DatasetError: FlyingThings3D files that do not pair up (before any training).
         FileNotFoundError: ``root`` without the FlyingThings3D layout.
     """

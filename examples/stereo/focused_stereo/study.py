@@ -202,7 +202,8 @@ def run_study(
             (:func:`focused_stereo.provenance.provenance`) and the two base configurations.
 
     Raises:
-        ConfigError: an unknown budget, fewer than 2 seeds, or ``jobs < 1``.
+        ConfigError: an unknown budget, fewer than 2 seeds, ``jobs < 1``, or a gamma given
+            twice (:func:`~focused_stereo.reproduce.gamma_names`).
     """
     if budget not in CPU_BUDGETS:
         raise ConfigError(f"unknown budget '{budget}'; available: {', '.join(CPU_BUDGETS)}")

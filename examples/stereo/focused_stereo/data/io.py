@@ -7,8 +7,9 @@ file is malformed or truncated. Missing files raise :class:`FileNotFoundError` a
 * PFM (FlyingThings3D, Middlebury): ``Pf`` (1 channel) or ``PF`` (3 channels), then width and
   height, then a scale whose sign gives the byte order (negative = little-endian), then float32
   rows stored bottom-to-top. The header is parsed by whitespace-separated tokens, so writers that
-  put width and height on separate lines are read too; the whitespace that ends the header (one
-  byte, or ``\r\n``, or more) is found from the exact data size, which the file must have.
+  put width and height on separate lines are read too. The header ends with the scale's line
+  end (spaces, then ``\n``, ``\r\n`` or ``\r``; without one, the single whitespace byte after
+  the scale), and the rest of the file must be exactly the data.
   ``+inf`` (Middlebury's "unknown") is kept.
 * KITTI disparity PNG: uint16, disparity = value / 256, value 0 = no ground truth.
 * Images: any 8- or 16-bit PNG/JPEG, or float TIFF with values in [0, 1], that Pillow reads,

@@ -216,17 +216,18 @@ def evaluate(
 
     Returns:
         The ``metrics.json`` content: ``{"models": {name: {"epe", "bad1", "bad3", "bad5",
-        "d1_all", ["d1_bg", "d1_fg"], "auc_avr", "auc_opt", "ratio", "auc_opt_closed_form",
-        "ratio_closed_form", "auc_random", "checkpoint", ...}},
+        "d1_all", ["d1_bg", "d1_fg"], "auc_avr", "auc_opt", "ratio", "checkpoint", ...}},
         "dataset", "resolution", "num_images", "conventions", "provenance"}``, the last from
-        :func:`focused_stereo.provenance.provenance`; confidence fields are ``None`` for rows
-        without confidence.
+        :func:`focused_stereo.provenance.provenance`; ``auc_avr``, ``auc_opt`` and ``ratio``
+        are ``None`` for rows without confidence, and only rows with confidence have
+        ``auc_opt_closed_form``, ``ratio_closed_form``, ``auc_random`` and the ``roc``.
 
     Raises:
         ConfigError: no model, an argument out of its range, or an ensemble baseline without
             a confidence model besides it (before any evaluation).
         CheckpointError: a missing, corrupt or mismatched checkpoint (before any evaluation).
-        DatasetError: a test pair that cannot be read (nothing in ``out_dir`` is replaced).
+        DatasetError: a test pair that cannot be read, or no test pair with a valid
+            ground-truth pixel (nothing in ``out_dir`` is replaced).
     """
     if not models:
         raise ConfigError("evaluate needs at least one checkpoint")
