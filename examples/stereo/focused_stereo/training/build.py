@@ -54,7 +54,6 @@ __all__ = [
     "build_model",
     "build_test_set",
     "trained_pairs",
-    "parse_difficulty",
     "uses_confidence",
 ]
 
