@@ -1,12 +1,16 @@
 """The loss's share of a DispFullNet training step: multi-scale FocusedL1 against multi-scale L1.
 
-One step is forward, ``MultiScaleLoss`` over all scales, backward and an Adam step. The same model
-(confidence heads on) and the same batch run every step, interleaved round by round: FocusedL1
-from the logits; ``MaskedL1``, which gives the heads no gradient; and ``MaskedL1`` plus
-``0 * sum(logits)``, which runs the heads' backward too, so that its difference to the FocusedL1
-step is the loss alone. The loss alone (forward + backward over all scales, on the model's
-outputs as leaves) is also timed in the same rounds, since the difference of two step times is
-noisier than either. Two settings: the CPU demo's (batch 8, 64x128, width 0.25, max
+Every step is the stereo example's own training step (``focused_stereo.training.train``), built
+from ``configs/cpu-small.yaml`` with ``loss.name`` focused-l1 or l1: the model's forward, the
+multi-scale loss as training computes it (each scale's sum over its valid pixels, divided by the
+valid pixels counted over all processes), backward, gradient clipping and an Adam step. The two
+runs' steps, and each loss alone (the same loss computation, forward and backward, on the model's
+outputs as leaves), are timed interleaved round by round on one batch of random images with a
+disparity target and about 20 % invalid pixels.
+
+The focused step trains the confidence heads that the L1 model lacks, so that step against step
+is what the switch costs in all; the difference of the two losses alone, against the L1 step, is
+the loss's own share. Two settings: the CPU demo's (batch 8, 64x128, width 0.25, max
 displacement 12) and a full-width network at 256x512 (batch 1, max displacement 40).
 
 Run: ``python benchmarks/bench_step.py [--repeats N] [--threads T] [--batch-large B]``.
@@ -16,20 +20,21 @@ from __future__ import annotations
 
 import argparse
 import os
+import tempfile
 import time
+from collections.abc import Callable
+from pathlib import Path
 
 import torch
 from _machine import cpu_model
-from focused_stereo.models import DispFullNet
-
-from focused_loss import FocusedL1, MaskedL1, MultiScaleLoss
-
-# The demo's first-phase weights, finest scale first (configs/cpu-small.yaml).
-WEIGHTS = (1.0, 0.5, 0.25, 0.125, 0.0625, 0.0, 0.0)
+from focused_stereo.training.config import load_config
+from focused_stereo.training.distributed import init_distributed, shutdown_distributed
+from focused_stereo.training.train import _Trainer
 
 
 def batch(size: int, shape: tuple[int, int], max_disparity: float, seed: int = 0):
-    """Random images and a disparity target with about 20 % invalid pixels."""
+    """Random images and a disparity target with about 20 % invalid pixels, as the training
+    loader gives them (its fifth item, which the step does not read, left out)."""
     gen = torch.Generator().manual_seed(seed)
     left = torch.rand(size, 3, *shape, generator=gen)
     right = torch.rand(size, 3, *shape, generator=gen)
@@ -38,55 +43,57 @@ def batch(size: int, shape: tuple[int, int], max_disparity: float, seed: int = 0
     return left, right, disparity, valid
 
 
+def trainer(loss: str, width: float, max_displacement: int, size: int,
+            shape: tuple[int, int], run_dir: Path) -> _Trainer:
+    """The training state of a run of ``loss`` (nothing is written to ``run_dir``)."""
+    cfg = load_config("cpu-small", overrides=[
+        f"loss.name={loss}", f"model.width={width}",
+        f"model.max_displacement={max_displacement}", f"train.batch_size={size}",
+        f"data.size=[{shape[0]}, {shape[1]}]", "train.device=cpu",
+    ])
+    ctx = init_distributed(cfg.train.device, what="train.device")
+    return _Trainer(cfg, run_dir, ctx, progress=False)
+
+
 def bench(name: str, width: float, max_displacement: int, size: int, shape: tuple[int, int],
           repeats: int) -> None:
-    model = DispFullNet(width=width, max_displacement=max_displacement,
-                        generator=torch.Generator().manual_seed(0)).train()
-    optimiser = torch.optim.Adam(model.parameters(), lr=1e-5)
-    left, right, disparity, valid = batch(size, shape, float(4 * max_displacement))
-    focused = MultiScaleLoss(FocusedL1(), weights=WEIGHTS)
-    plain = MultiScaleLoss(MaskedL1(), weights=WEIGHTS)
-    with torch.no_grad():
-        out = model(left, right)
-    preds = [p.detach().requires_grad_(True) for p in out.disparities]
-    logits = [lg.detach().requires_grad_(True) for lg in out.logits]
+    inputs = batch(size, shape, float(4 * max_displacement))
+    left, right, target, valid = inputs
+    with tempfile.TemporaryDirectory() as scratch:
+        runs = {loss: trainer(loss, width, max_displacement, size, shape, Path(scratch) / loss)
+                for loss in ("focused-l1", "l1")}
 
-    def step(loss_fn, with_logits: bool, heads_backward: bool = False):
-        def run():
-            result = model(left, right)
-            kwargs = {"logits": result.logits} if with_logits else {}
-            loss = loss_fn(result.disparities, disparity, mask=valid, **kwargs)
-            if heads_backward:
-                loss = loss + 0.0 * sum(lg.sum() for lg in result.logits)
-            optimiser.zero_grad(set_to_none=True)
-            loss.backward()
-            optimiser.step()
-        return run
+        def loss_alone(run: _Trainer) -> Callable[[], None]:
+            with torch.no_grad():
+                output = run.model(left, right)
+            leaves = output._replace(
+                disparities=tuple(p.requires_grad_(True) for p in output.disparities),
+                logits=None if output.logits is None
+                else tuple(lg.requires_grad_(True) for lg in output.logits))
 
-    def loss_only(loss_fn, with_logits: bool):
-        def run():
-            for leaf in (*preds, *logits):
-                leaf.grad = None
-            kwargs = {"logits": logits} if with_logits else {}
-            loss_fn(preds, disparity, mask=valid, **kwargs).backward()
-        return run
+            def run_once() -> None:
+                for leaf in (*leaves.disparities, *(leaves.logits or ())):
+                    leaf.grad = None
+                run._step_loss(leaves, target, valid)[0].backward()
+            return run_once
 
-    cases = {
-        "step, FocusedL1": step(focused, True),
-        "step, L1": step(plain, False),
-        "step, L1 + heads' backward": step(plain, False, heads_backward=True),
-        "loss alone, FocusedL1": loss_only(focused, True),
-        "loss alone, L1": loss_only(plain, False),
-    }
-    times: dict[str, list[float]] = {case: [] for case in cases}
-    load_before = os.getloadavg()[0]
-    for round_ in range(repeats + 1):
-        for case, fn in cases.items():  # interleaved, so that other load hits all alike
-            start = time.perf_counter()
-            fn()
-            if round_ > 0:  # round 0 warms up
-                times[case].append(time.perf_counter() - start)
-    load_after = os.getloadavg()[0]
+        cases = {
+            "step, FocusedL1": lambda: runs["focused-l1"]._train_step((*inputs, None)),
+            "step, L1": lambda: runs["l1"]._train_step((*inputs, None)),
+            "loss alone, FocusedL1": loss_alone(runs["focused-l1"]),
+            "loss alone, L1": loss_alone(runs["l1"]),
+        }
+        times: dict[str, list[float]] = {case: [] for case in cases}
+        load_before = os.getloadavg()[0]
+        for round_ in range(repeats + 1):
+            for case, fn in cases.items():  # interleaved, so that other load hits all alike
+                start = time.perf_counter()
+                fn()
+                if round_ > 0:  # round 0 warms up
+                    times[case].append(time.perf_counter() - start)
+        load_after = os.getloadavg()[0]
+        for run in runs.values():
+            shutdown_distributed(run.ctx)
     best = {case: min(ts) for case, ts in times.items()}
     median = {case: sorted(ts)[len(ts) // 2] for case, ts in times.items()}
     print(f"\n## {name}: DispFullNet(width={width}, max_displacement={max_displacement}), "
@@ -96,17 +103,13 @@ def bench(name: str, width: float, max_displacement: int, size: int, shape: tupl
     print("|---|---:|---:|")
     for case in cases:
         print(f"| {case} | {best[case] * 1e3:.1f} | {median[case] * 1e3:.1f} |")
-    for baseline in ("step, L1", "step, L1 + heads' backward"):
-        overhead = {
-            stat: (values["step, FocusedL1"] - values[baseline]) / values[baseline]
-            for stat, values in (("best", best), ("median", median))
-        }
-        print(f"step overhead of FocusedL1 over {baseline[6:]}: {overhead['best']:+.1%} (best), "
-              f"{overhead['median']:+.1%} (median)")
-    step_f, step_l = best["step, FocusedL1"], best["step, L1"]
-    loss_f, loss_l = best["loss alone, FocusedL1"], best["loss alone, L1"]
-    print(f"loss alone: FocusedL1 {loss_f / step_f:.1%} of its step, L1 {loss_l / step_l:.1%}; "
-          f"FocusedL1 - L1 = {(loss_f - loss_l) / step_l:+.1%} of the L1 step")
+    for stat, values in (("best", best), ("median", median)):
+        step_f, step_l = values["step, FocusedL1"], values["step, L1"]
+        loss_f, loss_l = values["loss alone, FocusedL1"], values["loss alone, L1"]
+        print(f"{stat}: the FocusedL1 step (confidence heads included) {step_f / step_l - 1:+.1%} "
+              f"over the L1 step; loss alone FocusedL1 {loss_f / step_f:.1%} of its step, "
+              f"L1 {loss_l / step_l:.1%}; FocusedL1 - L1 = {(loss_f - loss_l) / step_l:+.1%} of "
+              "the L1 step")
 
 
 def main() -> None:

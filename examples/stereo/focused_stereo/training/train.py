@@ -370,11 +370,12 @@ class _Trainer:
             return nullcontext()
         return torch.autocast(self.ctx.device.type, dtype=self.amp_dtype)
 
-    def _train_step(self, batch: Any) -> tuple[float, torch.Tensor]:
-        ctx, world = self.ctx, self.ctx.world_size
-        left, right, target, valid = _inputs(batch, ctx, self.cfg.train.channels_last)
-        with self._autocast():
-            output = self.model(left, right)
+    def _step_loss(
+        self, output: Any, target: torch.Tensor, valid: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """This process's loss of one step from the model's output, and the finest prediction
+        in float32. Apart from :meth:`_train_step` so that ``benchmarks/bench_step.py`` times the
+        loss exactly as training computes it."""
         predictions = [p.float() for p in output.disparities]
         logits = None if output.logits is None else [c.float() for c in output.logits]
         terms = self.loss_fn.terms(predictions, target, logits=logits, mask=valid)
@@ -384,8 +385,15 @@ class _Trainer:
         scheduled = weights_at(self.cfg.loss.weight_schedule, self.step)
         # As tensors on the device, in the terms' dtype as numbers would be: nothing here waits
         # for the device before backward() is queued.
-        weights = rank_weights(scheduled, all_reduce_sum(counts, ctx), world)
-        loss = self.loss_fn.combine(terms, weights.to(terms[0].loss.dtype))
+        weights = rank_weights(scheduled, all_reduce_sum(counts, self.ctx), self.ctx.world_size)
+        return self.loss_fn.combine(terms, weights.to(terms[0].loss.dtype)), predictions[0]
+
+    def _train_step(self, batch: Any) -> tuple[float, torch.Tensor]:
+        ctx, world = self.ctx, self.ctx.world_size
+        left, right, target, valid = _inputs(batch, ctx, self.cfg.train.channels_last)
+        with self._autocast():
+            output = self.model(left, right)
+        loss, finest = self._step_loss(output, target, valid)
         # The sum over processes of these per-process losses / W is the global-batch loss; every
         # process sees the same value, so all stop together on a non-finite one. It is read
         # after backward() is queued and before the optimizer step, which a non-finite loss
@@ -410,7 +418,7 @@ class _Trainer:
         self.step_lr = self.optimizer.param_groups[0]["lr"]  # this step's, for the log
         self.scheduler.step()
         with torch.no_grad():
-            error = (predictions[0] - target).abs() * valid
+            error = (finest - target).abs() * valid
             epe_terms = torch.stack([error.sum().double(), valid.sum().double()])
         return global_loss, epe_terms
 
