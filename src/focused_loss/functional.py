@@ -23,7 +23,9 @@ Implementation notes, shared by every loss here:
   gets weight zero, so it contributes exactly zero to the loss and to every gradient. A NaN
   *prediction*, and a prediction or logit of NaN or :math:`\pm\infty` at a masked element, is not
   hidden: weights multiply (a zero weight times an infinite term is NaN), so it shows as a NaN
-  loss and gradient. Only the target marks data as missing.
+  loss and a NaN confidence gradient. The L1 losses' prediction gradient there is
+  :math:`\operatorname{sign}(\text{NaN}) = 0`, as in torch's own ``l1_loss``, so
+  :func:`masked_l1_loss` shows it in its loss only. Only the target marks data as missing.
 * The elementwise math and its derivatives are fused into one :class:`torch.autograd.Function`
   that computes the gradients during the forward pass. The only full-size tensors it creates
   and saves for backward are these gradients: one map per input that needs a gradient
