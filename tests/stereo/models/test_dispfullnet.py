@@ -1,4 +1,4 @@
-"""DispFullNet: the published size, output contract, gradients, precision and layout."""
+"""DispFullNet: the published size and layers, output contract, gradients, precision and layout."""
 
 import math
 
@@ -6,6 +6,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 from focused_stereo.models import DispFullNet, MultiScaleOutput, Prediction
+from focused_stereo.models.correlation import correlation_1d_reference
+from torch import nn
 
 PUBLISHED_PARAMETERS = 42_444_413
 # Head inputs at width 1.0: 1024, 512, 256, 128, 64, 32 and 32 channels (2048 in all), 7 heads.
@@ -38,6 +40,108 @@ def test_confidence_heads_parameter_count():
     assert with_heads - PUBLISHED_PARAMETERS == HIDDEN_HEAD_PARAMETERS
     paper_heads = count(DispFullNet(width=1.0, confidence=True, confidence_hidden=0))
     assert paper_heads - PUBLISHED_PARAMETERS == PAPER_HEAD_PARAMETERS
+
+
+# The published layer table (CRL's deploy_kitti.prototxt), written out independently of the model:
+# module -> (kernel, stride, padding, channels in, channels out at width 1.0, leaky ReLU after).
+ENCODER = {
+    "conv1.0": (7, 2, 3, 3, 64, True),
+    "conv2.0": (5, 2, 2, 64, 128, True),
+    "conv_redir.0": (1, 1, 0, 128, 64, True),
+    "conv3.0": (5, 2, 2, 81 + 64, 256, True),
+    "conv3_1.0": (3, 1, 1, 256, 256, True),
+    "conv4.0": (3, 2, 1, 256, 512, True),
+    "conv4_1.0": (3, 1, 1, 512, 512, True),
+    "conv5.0": (3, 2, 1, 512, 512, True),
+    "conv5_1.0": (3, 1, 1, 512, 512, True),
+    "conv6.0": (3, 2, 1, 512, 1024, True),
+    "conv6_1.0": (3, 1, 1, 1024, 1024, True),
+}
+# Decoder levels, 1/32 to 1/1: (features in, skip channels, deconv out, iconv out).
+LEVELS = [(1024, 512, 512, 512), (512, 512, 256, 256), (256, 256, 128, 128),
+          (128, 128, 64, 64), (64, 64, 32, 32), (32, 3, 16, 32)]
+LAYERS = dict(ENCODER)
+for _i, (_c, _skip, _up, _out) in enumerate(LEVELS):
+    LAYERS[f"decoder.{_i}.deconv.0"] = (4, 2, 1, _c, _up, True)
+    LAYERS[f"decoder.{_i}.upsample_prediction"] = (4, 2, 1, 1, 1, False)
+    LAYERS[f"decoder.{_i}.iconv"] = (3, 1, 1, _skip + _up + 1, _out, False)  # no activation
+for _i, _c in enumerate([1024] + [level[-1] for level in LEVELS]):  # pr6 ... pr0
+    LAYERS[f"prediction_heads.{_i}"] = (3, 1, 1, _c, 1, False)
+
+
+def test_layer_table():
+    layers = {
+        name: (m.kernel_size, m.stride, m.padding, m.in_channels, m.out_channels)
+        for name, m in DispFullNet(confidence=False).named_modules()
+        if isinstance(m, nn.Conv2d | nn.ConvTranspose2d)
+    }
+    expected = {name: ((k, k), (s, s), (p, p), c_in, c_out)
+                for name, (k, s, p, c_in, c_out, _) in LAYERS.items()}
+    assert layers == expected
+
+
+def table_forward(model, left, right):
+    """The training-mode output computed from the layer table with the model's weights."""
+    modules = dict(model.named_modules())
+
+    def layer(name, x):
+        _, stride, padding, *_, lrelu = LAYERS[name]  # the kernel is the weight's
+        m = modules[name]
+        op = F.conv_transpose2d if isinstance(m, nn.ConvTranspose2d) else F.conv2d
+        x = op(x, m.weight, m.bias, stride=stride, padding=padding)
+        return F.leaky_relu(x, 0.1) if lrelu else x
+
+    def confidence_head(head, x):
+        if isinstance(head, nn.Conv2d):  # the paper's single conv
+            return F.conv2d(x, head.weight, head.bias, padding=1)
+        x = F.leaky_relu(F.conv2d(x, head[0].weight, head[0].bias, padding=1), 0.1)
+        return F.conv2d(x, head[2].weight, head[2].bias, padding=1)
+
+    height, width = left.shape[-2:]
+    pad = (0, -width % 64, 0, -height % 64)  # bottom and right, by edge replication
+    mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
+    image_l, image_r = (F.pad(x - mean, pad, mode="replicate") for x in (left, right))
+    conv1_l, conv1_r = layer("conv1.0", image_l), layer("conv1.0", image_r)
+    conv2_l, conv2_r = layer("conv2.0", conv1_l), layer("conv2.0", conv1_r)
+    x = torch.cat([correlation_1d_reference(conv2_l, conv2_r, model.max_displacement),
+                   layer("conv_redir.0", conv2_l)], dim=1)
+    encoder = {}
+    for name in ("conv3", "conv3_1", "conv4", "conv4_1", "conv5", "conv5_1", "conv6", "conv6_1"):
+        x = encoder[name] = layer(f"{name}.0", x)
+    skips = [encoder["conv5_1"], encoder["conv4_1"], encoder["conv3_1"], conv2_l, conv1_l, image_l]
+    features = [x]
+    predictions = [layer("prediction_heads.0", x)]
+    for i, skip in enumerate(skips):
+        up = layer(f"decoder.{i}.deconv.0", x)
+        up_prediction = layer(f"decoder.{i}.upsample_prediction", predictions[-1])
+        x = layer(f"decoder.{i}.iconv", torch.cat([skip, up, up_prediction], dim=1))
+        features.append(x)
+        predictions.append(layer(f"prediction_heads.{i + 1}", x))
+    logits = [confidence_head(head, f) for head, f in zip(model.confidence_heads, features,
+                                                         strict=True)]
+    # Finest first, each scale cropped to the cells that cover the input.
+    crops = [(..., slice(0, -(-height // 2**s)), slice(0, -(-width // 2**s))) for s in range(7)]
+    return ([p[c] for p, c in zip(predictions[::-1], crops, strict=True)],
+            [g[c] for g, c in zip(logits[::-1], crops, strict=True)])
+
+
+@pytest.mark.parametrize("hidden", [0, 32])
+def test_forward_follows_the_layer_table(hidden):
+    # Wiring, activations, strides, paddings, correlation, preprocessing and crops: none of them
+    # changes a parameter count. An odd size pads both dimensions; bias noise makes every bias
+    # count (they start at zero).
+    model = tiny(confidence_hidden=hidden).train()
+    with torch.no_grad():
+        for p in model.parameters():
+            if p.dim() == 1:
+                p.normal_(0, 0.1, generator=torch.Generator().manual_seed(p.numel()))
+    left, right = random_pair(2, 70, 100)
+    with torch.no_grad():
+        out = model(left, right)
+        disparities, logits = table_forward(model, left, right)
+    for s in range(7):
+        torch.testing.assert_close(out.disparities[s], disparities[s])
+        torch.testing.assert_close(out.logits[s], logits[s])
 
 
 @pytest.mark.parametrize("width", [0.5, 0.25, 0.01])
