@@ -324,8 +324,9 @@ def test_channels_last_matches_contiguous():
 
 
 def test_bad_arguments():
-    with pytest.raises(ValueError, match="width"):
-        DispFullNet(width=0.0)
+    for width in (0.0, math.nan, math.inf):
+        with pytest.raises(ValueError, match=f"width must be finite and > 0, got {width}"):
+            DispFullNet(width=width)
     with pytest.raises(ValueError, match="max_displacement"):
         DispFullNet(width=0.1, max_displacement=-1)
     with pytest.raises(ValueError, match="input_mean"):

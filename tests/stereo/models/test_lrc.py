@@ -94,8 +94,9 @@ def test_with_dispfullnet_restores_mode():
 
 def test_bad_arguments():
     left, right = shifted_pair(1)
-    with pytest.raises(ValueError, match="tau"):
-        left_right_consistency(WinnerTakeAll(2), left, right, tau=0.0)
+    for tau in (0.0, math.nan):
+        with pytest.raises(ValueError, match=f"tau must be > 0, got {tau}"):
+            left_right_consistency(WinnerTakeAll(2), left, right, tau=tau)
 
     class NoDisparity(nn.Module):
         def forward(self, left, right):

@@ -154,8 +154,8 @@ class DispFullNet(nn.Module):
         generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
-        if width <= 0:
-            raise ValueError(f"width must be > 0, got {width}")
+        if not 0 < width < math.inf:  # also NaN, which passes `width <= 0`
+            raise ValueError(f"width must be finite and > 0, got {width}")
         if confidence_hidden < 0:
             raise ValueError(f"confidence_hidden must be >= 0, got {confidence_hidden}")
         if max_displacement < 0:

@@ -65,7 +65,7 @@ def left_right_consistency(
         >>> left_right_consistency(model, torch.rand(1, 3, 32, 48), torch.rand(1, 3, 32, 48)).shape
         torch.Size([1, 1, 32, 48])
     """
-    if tau <= 0:
+    if not tau > 0:  # also NaN, which would make every confidence NaN
         raise ValueError(f"tau must be > 0, got {tau}")
     was_training = model.training
     model.eval()
