@@ -115,6 +115,12 @@ def test_bad_inputs():
         correlation_1d(x, x, -1)
     with pytest.raises(ValueError, match="tile_width"):
         correlation_1d(x, x, 1, tile_width=0)
+    # A bool or a fraction would otherwise run as another displacement or fail inside torch.
+    for bad in (True, 1.5):
+        with pytest.raises(TypeError, match="correlation_1d: max_displacement"):
+            correlation_1d(x, x, bad)
+        with pytest.raises(TypeError, match="correlation_1d: tile_width"):
+            correlation_1d(x, x, 1, tile_width=bad)
 
 
 @pytest.mark.parametrize(("left", "right"), [(torch.float64, torch.float32),

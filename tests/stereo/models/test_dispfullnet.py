@@ -324,11 +324,19 @@ def test_channels_last_matches_contiguous():
 
 
 def test_bad_arguments():
-    for width in (0.0, math.nan, math.inf):
-        with pytest.raises(ValueError, match=f"width must be finite and > 0, got {width}"):
+    for width, message in ((0.0, "needs width > 0"), (math.nan, "width must be finite"),
+                           (math.inf, "width must be finite")):
+        with pytest.raises(ValueError, match=f"DispFullNet.*{message}"):
             DispFullNet(width=width)
-    with pytest.raises(ValueError, match="max_displacement"):
+    with pytest.raises(ValueError, match="needs max_displacement >= 0"):
         DispFullNet(width=0.1, max_displacement=-1)
+    # Each would otherwise build a model: True as 1 displacement (3 correlation channels), a
+    # NaN mean as an all-NaN output; or fail deep in a layer with a message naming neither.
+    bad = [("max_displacement", True), ("max_displacement", 2.5), ("confidence_hidden", 2.5),
+           ("confidence", 1), ("negative_slope", math.nan), ("input_mean", (math.nan, 0.0, 0.0))]
+    for name, value in bad:
+        with pytest.raises((TypeError, ValueError), match=f"DispFullNet.*{name}"):
+            DispFullNet(width=0.1, **{name: value})
     with pytest.raises(ValueError, match="input_mean"):
         DispFullNet(width=0.1, input_mean=(0.5,))
     with pytest.raises(TypeError):

@@ -95,7 +95,7 @@ def test_with_dispfullnet_restores_mode():
 def test_bad_arguments():
     left, right = shifted_pair(1)
     for tau in (0.0, math.nan):
-        with pytest.raises(ValueError, match=f"tau must be > 0, got {tau}"):
+        with pytest.raises(ValueError, match="left_right_consistency.* tau"):
             left_right_consistency(WinnerTakeAll(2), left, right, tau=tau)
 
     class NoDisparity(nn.Module):

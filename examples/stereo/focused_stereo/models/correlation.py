@@ -25,6 +25,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from focused_loss._checks import int_parameter
+
 __all__ = ["correlation_1d", "correlation_1d_reference"]
 
 # Elements of one row-product tile ([rows, tile, tile + 2D]); 2**24 float32 values = 64 MiB.
@@ -42,8 +44,7 @@ def _check_inputs(left: Tensor, right: Tensor, max_displacement: int) -> None:
             "correlation_1d expects left and right of the same shape [B, C, H, W], "
             f"got {tuple(left.shape)} and {tuple(right.shape)}"
         )
-    if max_displacement < 0:
-        raise ValueError(f"max_displacement must be >= 0, got {max_displacement}")
+    int_parameter("correlation_1d", "max_displacement", max_displacement, at_least=0)
 
 
 def _auto_tile_width(rows: int, width: int, max_displacement: int) -> int:
@@ -92,8 +93,8 @@ def correlation_1d(
     d = max_displacement
     bands = 2 * d + 1
     rows = batch * height
-    if tile_width is not None and tile_width < 1:
-        raise ValueError(f"tile_width must be >= 1, got {tile_width}")
+    if tile_width is not None:
+        int_parameter("correlation_1d", "tile_width", tile_width, at_least=1)
 
     # [B*H, W, C] rows; a view for channels_last inputs.
     left_rows = (left * (1.0 / channels)).permute(0, 2, 3, 1).reshape(rows, width, channels)

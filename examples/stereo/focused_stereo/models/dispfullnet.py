@@ -10,6 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from focused_loss._checks import bool_parameter, int_parameter, real_parameter
 from focused_stereo.models.correlation import correlation_1d
 
 __all__ = ["DispFullNet", "MultiScaleOutput", "Prediction"]
@@ -154,14 +155,18 @@ class DispFullNet(nn.Module):
         generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
-        if not 0 < width < math.inf:  # also NaN, which passes `width <= 0`
-            raise ValueError(f"width must be finite and > 0, got {width}")
-        if confidence_hidden < 0:
-            raise ValueError(f"confidence_hidden must be >= 0, got {confidence_hidden}")
-        if max_displacement < 0:
-            raise ValueError(f"max_displacement must be >= 0, got {max_displacement}")
+        # The library's checks: NaN, infinities, bools (True as max_displacement 1) and
+        # fractional counts are refused with the argument's name, not met deep in a layer.
+        width = real_parameter("DispFullNet", "width", width, above=0.0)
+        confidence = bool_parameter("DispFullNet", "confidence", confidence)
+        confidence_hidden = int_parameter(
+            "DispFullNet", "confidence_hidden", confidence_hidden, at_least=0)
+        max_displacement = int_parameter(
+            "DispFullNet", "max_displacement", max_displacement, at_least=0)
+        negative_slope = real_parameter("DispFullNet", "negative_slope", negative_slope)
         if len(input_mean) != 3:
             raise ValueError(f"input_mean needs 3 values (RGB), got {len(input_mean)}")
+        input_mean = [real_parameter("DispFullNet", "input_mean", m) for m in input_mean]
         self.width = width
         self.max_displacement = max_displacement
         self.negative_slope = negative_slope

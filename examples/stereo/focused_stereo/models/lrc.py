@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from focused_loss._checks import real_parameter
 from focused_stereo.models.dispfullnet import Prediction
 
 __all__ = ["left_right_consistency", "right_view_disparity"]
@@ -65,8 +66,7 @@ def left_right_consistency(
         >>> left_right_consistency(model, torch.rand(1, 3, 32, 48), torch.rand(1, 3, 32, 48)).shape
         torch.Size([1, 1, 32, 48])
     """
-    if not tau > 0:  # also NaN, which would make every confidence NaN
-        raise ValueError(f"tau must be > 0, got {tau}")
+    tau = real_parameter("left_right_consistency", "tau", tau, above=0.0)
     was_training = model.training
     model.eval()
     try:
