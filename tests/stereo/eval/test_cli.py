@@ -364,7 +364,7 @@ def test_evaluation_under_two_processes_matches_one(runs, tmp_path):
     import sys
 
     args = ["-m", "focused_stereo", "evaluate", "--checkpoint", str(_checkpoint(runs, "focused")),
-            "--dataset", "flying-shapes", "--limit", "3", "--panels", "0", "--no-progress",
+            "--dataset", "flying-shapes", "--limit", "3", "--panels", "2", "--no-progress",
             "--device", "cpu"]
     single = tmp_path / "single"
     assert main(args[2:] + ["--out", str(single)]) == 0
@@ -384,6 +384,10 @@ def test_evaluation_under_two_processes_matches_one(runs, tmp_path):
         for key in ("epe", "bad1", "bad3", "d1_all", "auc_avr", "auc_opt", "ratio"):
             # One thread per process here, two in this process: convolutions round differently.
             assert two["models"][name][key] == pytest.approx(entry[key], rel=1e-6), key
+    # The panels are those of the first pairs, not of rank 0's share (pairs 0 and 2).
+    panels = sorted(path.name for path in (single / "panels").glob("*.png"))
+    assert panels == sorted(path.name for path in (merged / "panels").glob("*.png"))
+    assert [name[:4] for name in panels] == ["0000", "0001"]
 
 
 def test_failure_during_evaluation_leaves_earlier_outputs(runs, tmp_path):

@@ -15,8 +15,9 @@ every metric is computed over the valid ground-truth pixels:
   ``"<name> + LRC"``) and the confidence-guided ensemble of each confidence model with a
   baseline (``"<name> + ensemble"``).
 
-Under ``torchrun`` each process evaluates every ``WORLD_SIZE``-th image and the evaluators'
-states are merged, so every rank returns the metrics of the whole test set (rank 0 writes).
+Under ``torchrun`` rank 0 evaluates the pairs of the panels, the processes share the others
+(every ``WORLD_SIZE``-th each) and the evaluators' states are merged, so every rank returns the
+metrics of the whole test set (rank 0 writes).
 """
 
 from __future__ import annotations
@@ -258,7 +259,11 @@ def evaluate(
     count = len(dataset) if limit is None else min(limit, len(dataset))
     if count == 0:
         raise DatasetError(f"dataset '{dataset_name}' has no pairs to evaluate")
-    indices = range(ctx.rank, count, ctx.world_size)
+    # Rank 0 draws the panels, so it evaluates the first pairs, those of the panels; the ranks
+    # share the rest, every WORLD_SIZE-th pair each.
+    first = min(num_panels, count) if out_dir is not None else 0
+    indices = [*(range(first) if ctx.is_main else ()),
+               *range(first + ctx.rank, count, ctx.world_size)]
     staging = Path(tempfile.mkdtemp(prefix=".evaluate-", dir=_staging_parent(out_dir))) \
         if out_dir is not None and ctx.is_main else None
     panels: list[str] = []
