@@ -129,7 +129,8 @@ def reduce_loss(
 
     When every weight is zero (an empty mask) "mean" returns 0 with zero, finite gradients rather
     than :math:`0/0`. For "mean", float weights are first divided by their largest, which leaves
-    the mean unchanged and keeps it finite for any finite weights, however tiny or large. No host
+    the mean unchanged and keeps it finite for any finite weights, however tiny or large. "mean"
+    and "sum" are computed and returned in at least float32, as the losses are. No host
     synchronisation happens. The focused losses apply exactly this reduction inside their fused
     kernel (so that the per-element map need not be stored);
     ``reduce_loss(loss(..., reduction="none"), weight, "mean", weighted=True)`` equals
@@ -180,7 +181,8 @@ def reduce_loss(
         loss = torch.where(weight != 0, loss * weight, 0.0)
     if reduction == "none":
         return loss
-    total = loss.sum()
+    # In at least float32, as the losses compute: a float16 sum (and count) overflows at 65504.
+    total = loss.sum(dtype=torch.promote_types(loss.dtype, torch.float32))
     if reduction == "sum":
         return total
     if weight is None:

@@ -273,6 +273,19 @@ def test_reduce_loss_of_a_weighted_map_stays_finite_for_large_weights(scale):
     torch.testing.assert_close(torch.autograd.grad(mean, loss)[0], torch.full((16,), 1 / 16))
 
 
+@pytest.mark.parametrize("weight", [None, "bool", "float16"])
+def test_reduce_loss_of_a_float16_map_sums_in_float32(weight):
+    # 100000 float16 ones summed to inf in float16 (their count too): mean inf or NaN, not 1.
+    loss = torch.ones(100_000, dtype=torch.float16, requires_grad=True)
+    mask = {None: None, "bool": torch.ones(100_000, dtype=torch.bool),
+            "float16": torch.ones(100_000, dtype=torch.float16)}[weight]
+    mean = FF.reduce_loss(loss, mask)
+    assert mean.dtype == torch.float32 and mean.item() == 1.0
+    assert FF.reduce_loss(loss, mask, "sum").item() == 100_000.0
+    (grad,) = torch.autograd.grad(mean, loss)
+    assert grad.dtype == torch.float16 and torch.all(grad == 1e-5)
+
+
 def test_broadcast_confidence_for_multichannel_target():
     pred, target, logits, mask = _inputs(shape=(2, 2, 6, 5), conf_shape=(2, 1, 6, 5))
     mask = mask[:, :1]
