@@ -9,15 +9,22 @@ dependencies needs no install. To keep every line where only the end of the outp
 
 Checks, each printed as PASS or FAIL with what it measured:
 
-1. FocusedL1 and FocusedL2 on the device (closed form and generic path, float mask) against the
-   float64 CPU computation: loss and both gradients.
+1. FocusedL1 and FocusedL2 on the device (closed form and generic path, float and bool mask)
+   against the float64 CPU computation: loss and both gradients.
 2. The losses under ``torch.autocast`` (float16 and bfloat16 on CUDA): finite, close to float32,
    gradients in the inputs' dtype; float16 training steps with ``GradScaler``.
 3. ``torch.compile(FocusedL1())`` on the device equals the eager loss and gradients.
-4. ``focused_stereo.training.train`` for a few steps on the device: AMP float16 (with
-   gradient scaling), AMP bfloat16 and channels-last.
-5. The same training under ``torchrun`` with one process: a process group (NCCL on CUDA) and
-   DistributedDataParallel, with the collectives of training and validation.
+4. ``focused_stereo.training.train`` for a few steps on the device: float32, AMP float16 (with
+   gradient scaling), AMP bfloat16 and channels-last. The first step's loss, which depends only
+   on the seeded initialisation and data, is compared with a float32 run on the CPU; an AMP run
+   must differ from the float32 one on the device (autocast did run) and only the float16 one
+   saves a ``GradScaler`` state.
+5. ``focused_stereo.evaluation.evaluate`` on the device (a baseline and a focused model, with
+   LRC and the ensemble) against the same evaluation on the CPU.
+6. The training under ``torchrun`` with one process: a process group (NCCL on CUDA) and
+   DistributedDataParallel, with the collectives of training and validation; its losses equal
+   those of the run without torchrun. Then ``focused-stereo evaluate`` of its checkpoint under
+   ``torchrun`` (the evaluators merged by the process group) equals the evaluation without.
 
 Timings, side by side in this process: forward + backward of FocusedL1 (logits, mask) against
 ``F.l1_loss`` (no mask) at (8, 1, 384, 768), eager and compiled, with peak memory on CUDA; and one
@@ -30,6 +37,7 @@ The exit status is the number of failed checks.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import signal
@@ -50,7 +58,10 @@ ROOT = Path(__file__).resolve().parents[1]
 SOURCES = [str(ROOT / "src"), str(ROOT / "examples" / "stereo")]
 sys.path[:0] = SOURCES
 
+from focused_stereo.evaluation.evaluate import evaluate  # noqa: E402
 from focused_stereo.models import DispFullNet  # noqa: E402
+from focused_stereo.training.build import build_test_set  # noqa: E402
+from focused_stereo.training.checkpoint import read_checkpoint  # noqa: E402
 from focused_stereo.training.config import load_config, save_config  # noqa: E402
 from focused_stereo.training.train import train  # noqa: E402
 
@@ -150,12 +161,17 @@ def check_against_float64(device: torch.device) -> str:
     worst = 0.0
     for name, make in LOSSES.items():
         loss_fn = make()
-        reference = loss_and_grads(loss_fn, *loss_inputs(torch.device("cpu"), dtype=torch.float64))
-        measured = loss_and_grads(loss_fn, *loss_inputs(device))
-        for ref, got in zip(reference, measured, strict=True):
-            torch.testing.assert_close(got.double().cpu(), ref, rtol=1e-4, atol=1e-6, msg=name)
-            worst = max(worst, (got.double().cpu() - ref).abs().max().item())
-    return f"{len(LOSSES)} losses, max |device - float64| over loss and gradients {worst:.1e}"
+        # The float mask, then the bool one that training passes (a byte view in the kernel).
+        for as_mask in (lambda m: m, lambda m: m > 0):
+            *inputs, mask = loss_inputs(torch.device("cpu"), dtype=torch.float64)
+            reference = loss_and_grads(loss_fn, *inputs, as_mask(mask))
+            *inputs, mask = loss_inputs(device)
+            measured = loss_and_grads(loss_fn, *inputs, as_mask(mask))
+            for ref, got in zip(reference, measured, strict=True):
+                torch.testing.assert_close(got.double().cpu(), ref, rtol=1e-4, atol=1e-6, msg=name)
+                worst = max(worst, (got.double().cpu() - ref).abs().max().item())
+    return (f"{len(LOSSES)} losses, float and bool masks, max |device - float64| over loss and "
+            f"gradients {worst:.1e}")
 
 
 def autocast_dtypes(device: torch.device) -> list[torch.dtype]:
@@ -216,13 +232,27 @@ def check_compile(device: torch.device) -> str:
     return "compiled loss and gradients equal the eager ones"
 
 
-def tiny_training(device: torch.device, *overrides: str):
+def logged_losses(run_dir: Path) -> list[float]:
+    """The loss of every train record of a run's log (train.log_every=1: one per step)."""
+    records = map(json.loads, (run_dir / "log.jsonl").read_text().splitlines())
+    return [record["loss"] for record in records if record["kind"] == "train"]
+
+
+def tiny_training(device: torch.device, *overrides: str, run_dir: Path | None = None):
+    """``(validation metrics, each step's loss, the checkpoint's GradScaler state)`` of a 3-step
+    run; with ``run_dir`` the run (and its checkpoint) is kept there."""
     cfg = load_config("cpu-small", overrides=[*TINY_TRAINING, f"train.device={device}",
                                               *overrides])
-    with tempfile.TemporaryDirectory() as run_dir:
+    with tempfile.TemporaryDirectory() as folder:
+        run_dir = run_dir or Path(folder)
         result = train(cfg, run_dir, progress=False)
         assert result.step == 3 and result.checkpoint.is_file()
-        return result.metrics
+        scaler = read_checkpoint(result.checkpoint)["scaler"]
+        return result.metrics, logged_losses(run_dir), scaler
+
+
+def relative(a: float, b: float) -> float:
+    return abs(a - b) / max(abs(b), 1e-12)
 
 
 def check_training(device: torch.device) -> str:
@@ -231,38 +261,101 @@ def check_training(device: torch.device) -> str:
         variants["amp float16"] = ("train.amp=true", "train.amp_dtype=float16")
         variants["amp bfloat16"] = ("train.amp=true", "train.amp_dtype=bfloat16")
     variants["channels-last"] = ("train.channels_last=true",)
-    epe = {name: tiny_training(device, *overrides)["epe"] for name, overrides in variants.items()}
-    assert all(map(math.isfinite, epe.values())), epe
-    return ", ".join(f"{name} val EPE {value:.2f}" for name, value in epe.items())
+    runs = {name: tiny_training(device, *overrides) for name, overrides in variants.items()}
+    cpu = runs["float32"] if device.type == "cpu" else tiny_training(torch.device("cpu"))
+    cpu_losses = cpu[1]
+    lines = []
+    for name, (metrics, losses, scaler) in runs.items():
+        assert len(losses) == 3 and all(map(math.isfinite, losses)), (name, losses)
+        assert all(math.isfinite(value) for value in metrics.values()), (name, metrics)
+        # Same seeded weights and batches: step 1 differs from the CPU's by rounding alone
+        # (TF32 convolutions, or the autocast dtype), not by a wrong normalisation.
+        gap = relative(losses[0], cpu_losses[0])
+        assert gap < (0.05 if name.startswith("amp") else 0.01), (name, losses[0], cpu_losses[0])
+        if name.startswith("amp"):  # autocast ran: the forward pass rounded otherwise
+            assert losses[0] != runs["float32"][1][0], (name, "as float32")
+        assert (scaler is not None) == (name == "amp float16"), (name, scaler)
+        lines.append(f"{name} step-1 loss within {gap:.1e} of the CPU's, val EPE "
+                     f"{metrics['epe']:.2f}")
+    return "; ".join(lines)
+
+
+def comparable(metrics: dict) -> dict[tuple[str, str], float]:
+    """The headline numbers of an evaluation, by (row, metric)."""
+    return {(row, key): entry[key] for row, entry in metrics["models"].items()
+            for key in ("epe", "bad1", "bad3", "auc_avr", "auc_opt") if entry[key] is not None}
+
+
+def tiny_evaluation(checkpoints: dict[str, Path], device: torch.device | str) -> dict:
+    cfg = read_checkpoint(next(iter(checkpoints.values())))["config"]
+    return evaluate(checkpoints, build_test_set("flying-shapes", None, cfg), lrc=True,
+                    ensemble_with=checkpoints["baseline"], device=device, progress=False)
+
+
+def check_evaluation(device: torch.device) -> str:
+    with tempfile.TemporaryDirectory() as folder:
+        checkpoints = {}
+        for name, loss in (("baseline", "l1"), ("focused", "focused-l1")):
+            run_dir = Path(folder) / name
+            tiny_training(device, f"loss.name={loss}", run_dir=run_dir)
+            checkpoints[name] = run_dir / "checkpoints" / "last.pt"
+        on_device = comparable(tiny_evaluation(checkpoints, device))
+        on_cpu = comparable(tiny_evaluation(checkpoints, "cpu"))
+    assert on_device.keys() == on_cpu.keys() and len(on_cpu) >= 10, sorted(on_cpu)
+    # Where convolutions round otherwise (TF32), a few pixels of the 2 scenes change their rate
+    # or their rank by confidence; a misplaced or misaligned map moves far more.
+    worst = max(abs(on_device[key] - on_cpu[key]) / max(1.0, abs(on_cpu[key])) for key in on_cpu)
+    assert worst < 0.02, {key: (on_device[key], on_cpu[key]) for key in on_cpu}
+    rows = len({row for row, _ in on_cpu})
+    return f"{len(on_cpu)} metrics of {rows} rows (LRC, ensemble) within {worst:.1e} of the CPU's"
+
+
+def run_torchrun(arguments: list[str]) -> str:
+    """``torchrun --standalone --nproc_per_node=1 -m focused_stereo ARGUMENTS``; its stderr."""
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone",
+               "--nproc_per_node=1", "-m", "focused_stereo", *arguments]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [*SOURCES, *filter(None, [os.environ.get("PYTHONPATH")])])}
+    # A session of its own, so that a timeout ends torchrun's worker too, not torchrun alone.
+    process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        stdout, stderr = process.communicate(timeout=180)
+    except subprocess.TimeoutExpired:
+        os.killpg(process.pid, signal.SIGKILL)
+        stdout, stderr = process.communicate()
+        raise AssertionError("torchrun ran past 180 s\n" + stderr[-4000:]) from None
+    assert process.returncode == 0, stdout[-2000:] + stderr[-4000:]
+    return stderr
 
 
 def check_torchrun(device: torch.device) -> str:
     cfg = load_config("cpu-small", overrides=[*TINY_TRAINING, f"train.device={device}"])
     with tempfile.TemporaryDirectory() as folder:
-        config_path = Path(folder) / "config.yaml"
-        save_config(cfg, config_path)
-        command = [
-            sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=1",
-            "-m", "focused_stereo", "train", "--config", str(config_path),
-            "--run-dir", str(Path(folder) / "run"), "--no-progress",
-        ]
-        env = {**os.environ, "PYTHONPATH": os.pathsep.join(
-            [*SOURCES, *filter(None, [os.environ.get("PYTHONPATH")])])}
-        # A session of its own, so that a timeout ends torchrun's worker too, not torchrun alone.
-        process = subprocess.Popen(command, env=env, stdout=subprocess.PIPE,
-                                   stderr=subprocess.PIPE, text=True, start_new_session=True)
-        try:
-            stdout, stderr = process.communicate(timeout=180)
-        except subprocess.TimeoutExpired:
-            os.killpg(process.pid, signal.SIGKILL)
-            stdout, stderr = process.communicate()
-            raise AssertionError("torchrun ran past 180 s\n" + stderr[-4000:]) from None
-        assert process.returncode == 0, stdout[-2000:] + stderr[-4000:]
-        assert (Path(folder) / "run" / "checkpoints" / "last.pt").is_file()
-    backend = "nccl" if device.type == "cuda" else "gloo"
-    group = f"DistributedDataParallel over 1 process ({backend})"
-    assert group in stderr, stderr[-4000:]
-    return f"torchrun, 1 process: {group}, 3 steps and a checkpoint"
+        folder = Path(folder)
+        save_config(cfg, folder / "config.yaml")
+        stderr = run_torchrun(["train", "--config", str(folder / "config.yaml"),
+                               "--run-dir", str(folder / "run"), "--no-progress"])
+        checkpoint = folder / "run" / "checkpoints" / "last.pt"
+        assert checkpoint.is_file()
+        backend = "nccl" if device.type == "cuda" else "gloo"
+        group = f"DistributedDataParallel over 1 process ({backend})"
+        assert group in stderr, stderr[-4000:]
+        # One process: DDP's average and the all-reduced normalisation change nothing.
+        losses, alone = logged_losses(folder / "run"), tiny_training(device)[1]
+        gap = max(relative(a, b) for a, b in zip(losses, alone, strict=True))
+        assert len(losses) == 3 and gap < 1e-3, (losses, alone)
+        run_torchrun(["evaluate", "--checkpoint", str(checkpoint), "--dataset", "flying-shapes",
+                      "--device", str(device), "--panels", "0", "--no-progress",
+                      "--out", str(folder / "eval")])
+        merged = json.loads((folder / "eval" / "metrics.json").read_text())["models"]
+        direct = evaluate({"run": checkpoint}, build_test_set("flying-shapes", None, cfg),
+                          device=device, progress=False)["models"]["run"]
+        (row,) = merged.values()
+        for key in ("epe", "bad1", "auc_avr"):
+            assert relative(row[key], direct[key]) < 1e-4, (key, row[key], direct[key])
+    return (f"torchrun, 1 process: {group}, 3 steps within {gap:.1e} of the run without; "
+            "its evaluation under torchrun equals the one without")
 
 
 def loss_timings(device: torch.device, repeats: int) -> None:
@@ -353,6 +446,7 @@ def main() -> int:
     report.check("autocast", lambda: check_autocast(device))
     report.check("torch.compile", lambda: check_compile(device))
     report.check("training", lambda: check_training(device))
+    report.check("evaluation", lambda: check_evaluation(device))
     report.check("torchrun", lambda: check_torchrun(device))
     report.check("loss timings", lambda: loss_timings(device, args.repeats) or "printed above")
     report.check("model timings", lambda: model_timings(

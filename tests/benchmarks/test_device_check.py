@@ -9,8 +9,8 @@ import sys
 from pathlib import Path
 
 SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "device_check.py"
-CHECKS = ("losses against float64", "autocast", "torch.compile", "training", "torchrun",
-          "loss timings", "model timings")
+CHECKS = ("losses against float64", "autocast", "torch.compile", "training", "evaluation",
+          "torchrun", "loss timings", "model timings")
 
 
 def test_dry_run_on_cpu_passes_every_check():
