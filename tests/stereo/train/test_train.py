@@ -15,6 +15,7 @@ from focused_stereo.models import Prediction
 from focused_stereo.training.build import build_dataset, build_loss
 from focused_stereo.training.checkpoint import load_model, read_checkpoint
 from focused_stereo.training.config import load_config, save_config
+from focused_stereo.training.distributed import init_distributed
 from focused_stereo.training.train import _Trainer, rank_weights, train, weights_at
 
 from focused_loss.metrics import RegressionEvaluator
@@ -361,6 +362,16 @@ def test_channels_last_and_progress_bar_and_amp_request_on_cpu(
     a, b = read_checkpoint(result.checkpoint), read_checkpoint(reference.checkpoint)
     for key, value in b["model"].items():
         torch.testing.assert_close(a["model"][key], value, rtol=1e-3, atol=1e-5, msg=key)
+
+
+def test_validation_under_amp_measures_the_float32_model(tiny_config, tmp_path):
+    # AMP applies to CUDA only; forced here with the CPU's bfloat16 autocast, which rounds the
+    # confidences as a GPU's would (a few hundred distinct values an image, whose ties move AUC).
+    trainer = _Trainer(tiny_config("data.val_length=4"), tmp_path, init_distributed("cpu"),
+                       progress=False)
+    reference = trainer.validate()
+    trainer.amp, trainer.amp_dtype = True, torch.bfloat16
+    assert trainer.validate() == reference
 
 
 def test_cuda_device_without_a_gpu_is_a_device_error(tiny_config, tmp_path, monkeypatch):

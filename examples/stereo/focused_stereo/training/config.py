@@ -207,7 +207,8 @@ class TrainSection:
         seed: seeds the initialisation and, with the epoch and sample index, the data order and
             augmentation (so a resumed run sees the same batches).
         device: ``"auto"`` (CUDA when available), ``"cpu"``, ``"cuda"`` or ``"cuda:N"``.
-        amp: mixed precision on CUDA (ignored, with a warning, on CPU).
+        amp: mixed precision of the training steps on CUDA (ignored, with a warning, on CPU);
+            validation runs in float32.
         amp_dtype: ``"bfloat16"`` or ``"float16"`` (the latter with gradient scaling).
         channels_last: channels-last memory format for the model and inputs.
         workers: DataLoader worker processes.

@@ -468,7 +468,7 @@ class _Trainer:
     # -- validation ------------------------------------------------------------------------------
     @torch.no_grad()
     def validate(self) -> dict[str, float]:
-        """Metrics of the validation set, split across processes and merged."""
+        """Metrics of the validation set, split across processes and merged, in float32."""
         ctx, run = self.ctx, self.cfg.train
         module = self._module()
         module.eval()
@@ -480,8 +480,9 @@ class _Trainer:
                       if self.confidence else None)
         for batch in _loader(self.val_set, indices, run.val_batch_size, self.cfg, ctx, run.seed):
             left, right, target, valid = _inputs(batch, ctx, run.channels_last)
-            with self._autocast():
-                prediction = module(left, right)
+            # In float32 even when training under AMP, as `evaluate` measures: a half-precision
+            # confidence has a few hundred distinct values per image, whose ties move its AUC.
+            prediction = module(left, right)
             estimate = prediction.disparity.float()
             disparity.update(estimate, target, valid)
             if confidence is not None:
