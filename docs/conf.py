@@ -100,6 +100,7 @@ DOCTEST_NAMESPACES = [
     "focused_stereo.evaluation.evaluate",
     "focused_stereo.evaluation.predict",
     "focused_stereo.evaluation.ensemble",
+    "focused_stereo.evaluation.report",
     "focused_stereo.training.distributed",
     "focused_stereo.errors",
 ]
