@@ -92,6 +92,22 @@ def test_every_docstring_example_is_on_an_api_page():
     assert not missing, f"examples that no page of docs/api/ documents (so never run): {missing}"
 
 
+def expected_output(example: str) -> list[str]:
+    """The lines of a doctest example that are output to compare, not code."""
+    return [line for line in (line.strip() for line in example.splitlines())
+            if line and not line.startswith((">>>", "..."))]
+
+
+def test_every_docstring_example_shows_output_to_compare():
+    # An example that prints nothing fails only if it raises: a wrong value passes.
+    silent = []
+    for name, obj, _ in examples():
+        body = inspect.getdoc(obj).split(">>>", 1)[1]
+        if not expected_output(">>>" + body.split("\n\n", 1)[0]):
+            silent.append(name)
+    assert not silent, f"examples without output to compare: {silent}"
+
+
 def test_the_reader_finds_the_examples_and_the_pages():
     # A reader that found nothing on either side would pass the test above.
     objects, _ = documented()
