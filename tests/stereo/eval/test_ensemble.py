@@ -72,3 +72,24 @@ def test_evaluated_ensemble_takes_the_baselines_disparity_at_the_least_confident
         assert entry[key] == pytest.approx(expected[key])
     # a quarter of the pixels come from the baseline: better than the model, worse than the baseline
     assert metrics["baseline"]["epe"] < entry["epe"] < metrics["g0"]["epe"]
+
+
+@pytest.mark.parametrize("baseline_confidence", [False, True])
+def test_a_model_named_like_another_models_ensemble_keeps_its_own_row(stub_checkpoints,
+                                                                      baseline_confidence):
+    gen = torch.Generator().manual_seed(1)
+    target = torch.rand(1, 1, 6, 8, generator=gen) * 20 + 5
+    own = target + torch.randn(1, 1, 6, 8, generator=gen) * 3
+    other = target + 0.1
+    confidence = torch.rand(1, 1, 6, 8, generator=gen)
+    stub_checkpoints({"own.pt": (own, confidence),
+                      "other.pt": (other, confidence if baseline_confidence else None)})
+    image = torch.zeros(3, 6, 8)
+    dataset = [StereoSample(image, image, target[0], torch.ones(1, 6, 8, dtype=torch.bool),
+                            {"name": "s"})]
+    alone = evaluate({"x + ensemble": "own.pt"}, dataset, device="cpu", progress=False)
+    both = evaluate({"x + ensemble": "own.pt", "x": "other.pt"}, dataset,
+                    ensemble_with="other.pt", device="cpu", progress=False)
+    for key in ("epe", "bad1", "auc_avr"):
+        assert both["models"]["x + ensemble"][key] == alone["models"]["x + ensemble"][key]
+    assert "x + ensemble + ensemble" in both["models"]

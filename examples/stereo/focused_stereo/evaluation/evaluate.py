@@ -414,13 +414,15 @@ def _evaluate_pair(sample: StereoSample, loaded: list[_Model], rows: dict[str, _
                     target, valid, obj_map, regions)
     if baseline is not None:
         fallback = predictions[baseline.name].disparity
+        # The models _make_rows gave an ensemble row: looked up by name alone, a model named
+        # "<other> + ensemble" would take the other's ensemble into its own row.
         for model in loaded:
-            name = f"{model.name} + ensemble"
-            if name in rows:
+            if model is not baseline and model.has_confidence:
                 own = predictions[model.name]
                 ensembled = confidence_guided_ensemble(own.disparity, own.confidence, fallback,
                                                        fraction=fraction)
-                _update(rows[name], ensembled.float(), None, target, valid, obj_map, regions)
+                _update(rows[f"{model.name} + ensemble"], ensembled.float(), None, target, valid,
+                        obj_map, regions)
     return [PanelRow(m.name, predictions[m.name].disparity[0].cpu(),
                      None if predictions[m.name].confidence is None
                      else predictions[m.name].confidence[0].cpu())
