@@ -368,6 +368,10 @@ def _reproduce(args: argparse.Namespace) -> int:
 def _study(args: argparse.Namespace) -> int:
     from focused_stereo.study import STUDY_GAMMAS, run_study
 
+    if args.jobs > 1 and args.threads != 1:
+        # Each of the --jobs processes sets one thread for itself: the value would be ignored.
+        raise UserError(f"--threads {args.threads} applies to --jobs 1 only; each of the "
+                        f"--jobs {args.jobs} processes runs one thread")
     out = Path(args.out)
     study = run_study(out, budget=args.budget, seeds=args.seeds, jobs=args.jobs,
                       gammas=tuple(args.gamma) if args.gamma else STUDY_GAMMAS,
@@ -576,7 +580,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=_positive_int, default=3, metavar="N",
                    help="seeds 0..N-1 (default %(default)s)")
     p.add_argument("--jobs", type=_positive_int, default=2, metavar="N",
-                   help="runs side by side, one thread each (default %(default)s)")
+                   help="runs side by side, one thread each (default %(default)s; --threads "
+                        "applies to --jobs 1)")
     p.add_argument("--gamma", type=_non_negative_float, action="append", metavar="G",
                    help="gamma of the focused models (repeatable; default 0 0.5 1 2)")
     p.add_argument("--out", type=_folder, default="runs/study", metavar="DIR",

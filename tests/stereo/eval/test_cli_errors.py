@@ -5,6 +5,7 @@ import shutil
 
 import pytest
 import torch
+from focused_stereo import study
 from focused_stereo.cli import main
 from focused_stereo.errors import DeviceError
 from focused_stereo.training.checkpoint import atomic_save, read_checkpoint
@@ -114,6 +115,18 @@ def test_study_json_that_is_a_folder_is_refused_before_the_study(tmp_path, capsy
     line = _error_line(capsys, "study", ["study", "--json", str(tmp_path), "--out",
                                          str(tmp_path / "study")])
     assert f"argument --json: {tmp_path}: the output must be a file, but it is a folder" in line
+    assert not (tmp_path / "study").exists()
+
+
+def test_study_threads_that_its_worker_processes_would_ignore_are_refused(tmp_path, capsys,
+                                                                          monkeypatch):
+    def started(*args, **kwargs):
+        raise AssertionError("the study started")
+
+    monkeypatch.setattr(study, "run_study", started)
+    line = _error_line(capsys, "study", ["study", "--jobs", "2", "--threads", "4", "--out",
+                                         str(tmp_path / "study")])
+    assert "--threads 4 applies to --jobs 1 only" in line
     assert not (tmp_path / "study").exists()
 
 
