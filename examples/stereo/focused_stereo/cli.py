@@ -231,6 +231,9 @@ def _model_names(checkpoints: Sequence[str], names: Sequence[str] | None,
     if names and len(names) != len(checkpoints):
         raise UserError(f"got {len(names)} --name for {len(checkpoints)} --checkpoint; give one "
                         "name per checkpoint or none")
+    blank = next((name for name in names or () if not name.strip()), None)
+    if blank is not None:  # a row without a name in the table and a "" key in metrics.json
+        raise UserError(f"--name {blank!r}: a row name must not be blank")
     models: dict[str, Path] = {}
     for i, checkpoint in enumerate(checkpoints):
         name = names[i] if names else default_name(configs[checkpoint])

@@ -134,6 +134,8 @@ def test_ensemble_options_that_would_be_ignored_are_refused(run, tmp_path, capsy
     checkpoint = str(run / "checkpoints" / "last.pt")
     evaluate = ["evaluate", "--checkpoint", checkpoint, "--dataset", "flying-shapes",
                 "--limit", "1", "--out", str(tmp_path / "eval")]
+    line = _error_line(capsys, "evaluate", [*evaluate, "--name", " "])
+    assert "--name ' ': a row name must not be blank" in line
     line = _error_line(capsys, "evaluate", [*evaluate, "--ensemble-fraction", "0.3"])
     assert "--ensemble-fraction applies to the ensemble: give --ensemble-with too" in line
     # The model is its own baseline: no other model to ensemble with, so no ensemble row.
