@@ -74,7 +74,9 @@ def test_evaluate_writes_metrics_report_roc_and_panels(runs, tmp_path, capsys):
         "--no-progress", "--device", "cpu",
     ])
     assert code == 0
-    assert "| Method | γ | AUC_opt | AUC_avr | ratio | saturated | EPE |" in capsys.readouterr().out
+    captured = capsys.readouterr()
+    assert "| Method | γ | AUC_opt | AUC_avr | ratio | saturated | EPE |" in captured.out
+    assert "replacing" not in captured.err
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["dataset"] == "flying-shapes" and metrics["resolution"] is None
     assert metrics["num_images"] == 2
@@ -112,6 +114,7 @@ def test_evaluate_writes_metrics_report_roc_and_panels(runs, tmp_path, capsys):
     assert main(["evaluate", "--checkpoint", str(_checkpoint(runs, "baseline")), "--dataset",
                  "flying-shapes", "--limit", "2", "--panels", "0", "--out", str(out),
                  "--no-progress", "--device", "cpu"]) == 0
+    assert f"replacing the earlier evaluation in {out}" in capsys.readouterr().err
     assert list(json.loads((out / "metrics.json").read_text())["models"]) == ["baseline (l1)"]
     assert "roc.png" not in (out / "report.md").read_text()
     assert not (out / "roc.png").exists()

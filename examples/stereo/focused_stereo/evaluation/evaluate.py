@@ -22,6 +22,7 @@ metrics of the whole test set (rank 0 writes).
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import shutil
@@ -56,6 +57,8 @@ __all__ = [
     "describe_model",
     "evaluate",
 ]
+
+logger = logging.getLogger(__name__)
 
 # Test resolutions (H, W) of the paper; None: the images' own size.
 DEFAULT_RESOLUTIONS: dict[str, tuple[int, int] | None] = {
@@ -313,6 +316,8 @@ _PANELS = "panels"
 
 
 def _publish(staging: Path, out_dir: Path) -> None:
+    if (out_dir / "metrics.json").exists():  # a rerun into the same --out must not pass unseen
+        logger.info("replacing the earlier evaluation in %s", out_dir)
     for name in _OUTPUTS:
         if not (staging / name).exists():
             (out_dir / name).unlink(missing_ok=True)
