@@ -207,11 +207,13 @@ def _output_file(text: str) -> Path:
 
 # -- train -----------------------------------------------------------------------------------
 def _train(args: argparse.Namespace) -> int:
+    from focused_stereo.training.build import check_names
     from focused_stereo.training.config import config_to_yaml, load_config
     from focused_stereo.training.train import train
 
     cfg = load_config(args.config, overrides=args.set)
-    if args.print_config:  # what train writes to run_dir/config.yaml
+    if args.print_config:  # what train writes to run_dir/config.yaml, and would train on
+        check_names(cfg)
         print(config_to_yaml(cfg), end="")
         return 0
     run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / Path(args.config).stem

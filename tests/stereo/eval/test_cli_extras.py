@@ -35,6 +35,18 @@ def test_print_config_prints_the_resolved_config_and_does_not_train(tmp_path, ca
     assert not (tmp_path / "r").exists()
 
 
+@pytest.mark.parametrize("override", ["loss.name=focal", "loss.prior=gauss", "model.name=psm",
+                                      "data.dataset=kitti", "data.dataset=middlebury2014"])
+def test_print_config_refuses_names_train_would_refuse(capsys, override):
+    # middlebury2014 is a test set only: evaluate takes it, train does not.
+    assert main(["train", "--config", "cpu-small", "--set", override, "--print-config"]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    key = override.split("=")[0]
+    assert f"unknown {key} '{override.split('=')[1]}'; available:" in captured.err
+    assert len(captured.err.strip().splitlines()) == 1
+
+
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("cli-extras") / "run"

@@ -53,6 +53,7 @@ __all__ = [
     "build_loss",
     "build_model",
     "build_test_set",
+    "check_names",
     "trained_pairs",
     "uses_confidence",
 ]
@@ -67,6 +68,20 @@ def _lookup(registry: Mapping[str, V], name: str, key: str) -> V:
     if name not in registry:
         raise ConfigError(f"unknown {key} '{name}'; available: {', '.join(sorted(registry))}")
     return registry[name]
+
+
+def check_names(cfg: TrainConfig) -> None:
+    """Refuse a configuration naming a model, loss, prior or training dataset that this version
+    cannot build, without building anything (``train --print-config`` prints only what
+    :func:`~focused_stereo.training.train.train` would run).
+
+    Raises:
+        ConfigError: the first unknown name, with the available ones.
+    """
+    _lookup(_MODELS, cfg.model.name, "model.name")
+    _lookup(_LOSSES, cfg.loss.name, "loss.name")
+    _lookup(_PRIORS, cfg.loss.prior, "loss.prior")
+    _lookup(dict.fromkeys(available_datasets()), cfg.data.dataset, "data.dataset")
 
 
 # -- models ------------------------------------------------------------------------------------
