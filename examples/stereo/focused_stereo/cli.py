@@ -236,6 +236,9 @@ def _model_names(checkpoints: Sequence[str], names: Sequence[str] | None,
     blank = next((name for name in names or () if not name.strip()), None)
     if blank is not None:  # a row without a name in the table and a "" key in metrics.json
         raise UserError(f"--name {blank!r}: a row name must not be blank")
+    repeated = next((name for i, name in enumerate(names or ()) if name in names[:i]), None)
+    if repeated is not None:  # numbering it, as default names are, would rename the user's row
+        raise UserError(f"--name {repeated!r} is given twice; each row needs its own name")
     models: dict[str, Path] = {}
     for i, checkpoint in enumerate(checkpoints):
         name = names[i] if names else default_name(configs[checkpoint])

@@ -136,6 +136,9 @@ def test_ensemble_options_that_would_be_ignored_are_refused(run, tmp_path, capsy
                 "--limit", "1", "--out", str(tmp_path / "eval")]
     line = _error_line(capsys, "evaluate", [*evaluate, "--name", " "])
     assert "--name ' ': a row name must not be blank" in line
+    line = _error_line(capsys, "evaluate", [*evaluate, "--checkpoint", checkpoint, "--name", "a",
+                                            "--name", "a"])
+    assert "--name 'a' is given twice; each row needs its own name" in line
     line = _error_line(capsys, "evaluate", [*evaluate, "--ensemble-fraction", "0.3"])
     assert "--ensemble-fraction applies to the ensemble: give --ensemble-with too" in line
     # The model is its own baseline: no other model to ensemble with, so no ensemble row.
