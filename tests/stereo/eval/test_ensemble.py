@@ -45,6 +45,10 @@ def test_kept_pixels_keep_their_own_disparity():
 def test_bad_arguments():
     with pytest.raises(ValueError, match="fraction"):
         least_confident_mask(torch.rand(4, 4), 1.5)
+    # Two images given as [2, H, W] would be ranked together: 25 % of the pair, not of each.
+    for shape in ((2, 4, 4), (1, 2, 4, 4), (4,)):
+        with pytest.raises(ValueError, match=r"confidence must be \[B, 1, H, W\]"):
+            least_confident_mask(torch.rand(shape), 0.25)
     with pytest.raises(ValueError, match="one shape"):
         confidence_guided_ensemble(torch.zeros(1, 1, 2, 2), torch.zeros(1, 1, 2, 3),
                                    torch.zeros(1, 1, 2, 2))

@@ -14,7 +14,8 @@ __all__ = ["confidence_guided_ensemble", "least_confident_mask"]
 
 
 def least_confident_mask(confidence: Tensor, fraction: float) -> Tensor:
-    """Marks exactly ``round(fraction * H * W)`` least-confident pixels of every image.
+    """Marks exactly ``floor(fraction * H * W + 1/2)`` least-confident pixels of every image
+    (the count rounded half up).
 
     Ties are safe: a saturated sigmoid gives many pixels the very same confidence, and a
     threshold (``c <= quantile``) would take whole tie groups and replace more than asked.
@@ -35,6 +36,10 @@ def least_confident_mask(confidence: Tensor, fraction: float) -> Tensor:
     """
     if not 0.0 <= fraction <= 1.0:
         raise ValueError(f"fraction must lie in [0, 1], got {fraction}")
+    shape = tuple(confidence.shape)
+    if not (len(shape) == 2 or (len(shape) in (3, 4) and shape[-3] == 1)):
+        # [2, H, W] would be ranked as one image, and [B, 2, H, W] pool its two channels.
+        raise ValueError(f"confidence must be [B, 1, H, W], [1, H, W] or [H, W], got {shape}")
     per_image = confidence.reshape(confidence.shape[0], -1) if confidence.dim() == 4 \
         else confidence.reshape(1, -1)
     count = int(fraction * per_image.shape[1] + 0.5)
