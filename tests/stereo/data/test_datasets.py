@@ -137,8 +137,9 @@ def test_middlebury_scene_filter_and_errors(trees, tmp_path):
 def test_a_middlebury_tree_of_another_resolution_is_named_in_the_error(trees):
     # a MiddEval3 download of the half size only: resolution F finds nothing, and says why
     root = trees.middlebury(folder="trainingH")
-    with pytest.raises(FileNotFoundError, match="it holds trainingH: use resolution 'H' or 'Q', "
-                       "or point the root at .*trainingH"):
+    with pytest.raises(FileNotFoundError, match="it holds trainingH: point the root at "
+                       ".*trainingH .scene folders directly., or pass Middlebury2014 "
+                       "resolution='H' or 'Q'"):
         Middlebury2014(root)
     assert len(Middlebury2014(root, resolution="H")) == len(Middlebury2014(root / "trainingH"))
 

@@ -357,9 +357,10 @@ trainingF/ trainingH/ trainingQ/      (or, for resolution "F", the scene folders
         if not folders and base == self.root:
             # A MiddEval3 download of the half or quarter size only: name what is there.
             others = [f"training{r}" for r in "HQ" if (self.root / f"training{r}").is_dir()]
-            hint = (f"; it holds {' and '.join(others)}: use resolution 'H' or 'Q', or point "
-                    f"the root at {self.root / others[0]} (scene folders directly)"
-                    if others else "")
+            # The root is what the command line can change; resolution only Python can.
+            hint = (f"; it holds {' and '.join(others)}: point the root at "
+                    f"{self.root / others[0]} (scene folders directly), or pass Middlebury2014 "
+                    "resolution='H' or 'Q'" if others else "")
             raise self.missing(f"{base} holds neither trainingF/ nor scene folders{hint}")
         if self.scenes is not None:
             found = {f.name: f for f in folders}
