@@ -72,6 +72,7 @@ Implementation notes, shared by every loss here:
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 from typing import Literal, NamedTuple, cast
@@ -568,7 +569,7 @@ class _FusedFocusedLoss(torch.autograd.Function):
         grad_confidence = torch.empty_like(like) if need_confidence_grad else None
         total = like.new_zeros(())
         count = like.new_zeros(())  # the mean's denominator: total weight
-        with torch.autocast(device_type=pred.device.type, enabled=False):
+        with _without_autocast(pred.device.type):
             for part in parts:
                 size = flat_pred[part].numel()
                 loss, weight = kernel(
@@ -647,6 +648,14 @@ def _may_overwrite_saved_maps(grad_out: Tensor) -> bool:
     return not _current_backward_keeps_graph()
 
 
+def _without_autocast(device_type: str) -> contextlib.AbstractContextManager[object]:
+    """Autocast turned off for the kernel, where the device has autocast at all: entering it for
+    another device (``meta``, used for shape inference) raises."""
+    if torch.amp.is_autocast_available(device_type):
+        return torch.autocast(device_type=device_type, enabled=False)
+    return contextlib.nullcontext()
+
+
 def _grad_with_graph(
     spec: _KernelSpec,
     needs_input_grad: tuple[bool, ...],
@@ -663,7 +672,7 @@ def _grad_with_graph(
         (i, tensor) for i, tensor in enumerate((pred, target, confidence_input))
         if needs_input_grad[i] and tensor is not None
     ]
-    with torch.autocast(device_type=pred.device.type, enabled=False):
+    with _without_autocast(pred.device.type):
         loss = _differentiable_loss(spec, pred, target, confidence_input, mask)
     # allow_unused: a user's map and prior may ignore the confidence; None is a zero gradient.
     grads = torch.autograd.grad(

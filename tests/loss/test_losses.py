@@ -707,3 +707,20 @@ def test_reduce_loss_weights_broadcast_and_empty():
     assert empty.item() == 0 and torch.all(g == 0)
     with pytest.raises(ValueError, match="reduction"):
         FF.reduce_loss(loss, reduction="max")
+
+
+@pytest.mark.parametrize("loss_cls", [FocusedL1, FocusedL2])
+@pytest.mark.parametrize("generic", [False, True])
+@pytest.mark.parametrize("reduction", ["mean", "none"])
+def test_meta_tensors_give_shapes_without_computing(loss_cls, generic, reduction):
+    # Shape inference on the meta device (no data, no autocast there) must not fail.
+    kwargs = {"variance": ExponentialVariance()} if generic else {}
+    loss_fn = loss_cls(reduction=reduction, **kwargs)
+    pred = torch.zeros(2, 1, 4, 4, device="meta", requires_grad=True)
+    logits = torch.zeros(2, 1, 4, 4, device="meta", requires_grad=True)
+    mask = torch.ones(2, 1, 4, 4, dtype=torch.bool, device="meta")
+    loss = loss_fn(pred, torch.zeros(2, 1, 4, 4, device="meta"), logits=logits, mask=mask)
+    assert loss.device.type == "meta"
+    assert loss.shape == (() if reduction == "mean" else (2, 1, 4, 4))
+    (grad_pred,) = torch.autograd.grad(loss.sum(), pred, create_graph=True)
+    assert grad_pred.shape == pred.shape and grad_pred.requires_grad
