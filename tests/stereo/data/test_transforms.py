@@ -138,6 +138,19 @@ def test_resize_scales_disparity_and_never_leaks_invalid(size):
     assert out.meta["occluded"].dtype == torch.bool and out.meta["ndisp"] == 64
 
 
+@pytest.mark.parametrize("size", [(16, 32), (40, 96)])
+def test_resize_marks_matches_that_leave_the_resized_view_on_flying_shapes(size):
+    sample = FlyingShapes(size=(32, 64), max_disparity=16.0, length=1, difficulty="hard")[0]
+    out = T.Resize(size)(sample)
+    match = torch.arange(size[1]) - out.disparity
+    out_of_frame = (match < 0) | (match > size[1] - 1)
+    assert out_of_frame.any()
+    assert (out.meta["out_of_frame"] >= out_of_frame).all()
+    assert (out.meta["occluded"] >= out.meta["out_of_frame"]).all()
+    nearest = T.Resize(size)(sample._replace(meta={"name": "n"}))
+    assert torch.equal(out.disparity, nearest.disparity)  # the maps change, not the targets
+
+
 def test_resize_bilinear_images_and_identity():
     ramp = torch.linspace(0, 1, 12).expand(3, 8, 12).contiguous()
     sample = make_sample()._replace(left=ramp)

@@ -72,6 +72,20 @@ class Compose:
 _NO_MATCH_KEYS = ("occluded", "out_of_frame")
 
 
+def _mark_no_match(meta: dict[str, Any], disparity: torch.Tensor) -> dict[str, Any]:
+    """Add to the no-match maps of ``meta`` the pixels whose match ``x - d`` falls outside
+    ``[0, width - 1]`` of a right view as wide as ``disparity``: a crop or a resize moves the edges
+    of the frame relative to the matches."""
+    if any(key in meta for key in _NO_MATCH_KEYS):
+        width = disparity.shape[-1]
+        match = torch.arange(width, dtype=disparity.dtype) - disparity
+        leaves = (match < 0) | (match > width - 1)
+        for key in _NO_MATCH_KEYS:
+            if key in meta:
+                meta[key] = meta[key] | leaves
+    return meta
+
+
 def _positive_size(what: str, size: tuple[int, int]) -> tuple[int, int]:
     """``(height, width)`` as ints; ValueError unless both are positive (an empty output)."""
     height, width = int(size[0]), int(size[1])
@@ -108,13 +122,8 @@ class RandomCrop:
         def crop(x: torch.Tensor) -> torch.Tensor:
             return x[..., top : top + crop_h, left : left + crop_w]
 
-        disparity, meta = crop(sample.disparity), _spatial_meta(sample, crop)
-        if any(key in meta for key in _NO_MATCH_KEYS):
-            match = torch.arange(crop_w, dtype=disparity.dtype) - disparity
-            out_of_crop = (match < 0) | (match > crop_w - 1)
-            for key in _NO_MATCH_KEYS:
-                if key in meta:
-                    meta[key] = meta[key] | out_of_crop
+        disparity = crop(sample.disparity)
+        meta = _mark_no_match(_spatial_meta(sample, crop), disparity)
         return StereoSample(crop(sample.left), crop(sample.right), disparity, crop(sample.valid),
                             meta)
 
@@ -231,6 +240,9 @@ class Resize:
     Images use bilinear interpolation (antialiased when shrinking). Disparity, the valid mask and
     per-pixel meta use nearest-neighbour sampling ("nearest-exact"), so every output disparity is
     a scaled input disparity of the same pixel and invalid entries never blend into valid ones.
+    Nearest sampling moves a pixel's match ``x - d`` by up to half a pixel, so the no-match maps
+    ``meta["occluded"]`` and ``meta["out_of_frame"]``, where present, also gain the pixels whose
+    match falls outside ``[0, width - 1]`` of the resized right view, as after :class:`RandomCrop`.
     """
 
     def __init__(self, size: tuple[int, int]) -> None:
@@ -252,12 +264,11 @@ class Resize:
 
         disparity = _resize_nearest(sample.disparity, self.size) * (self.size[1] / width)
         valid = _resize_nearest(sample.valid, self.size)
+        disparity = torch.where(valid, disparity, torch.zeros_like(disparity))
+        meta = _spatial_meta(sample, lambda x: _resize_nearest(x, self.size))
         return StereoSample(
-            image(sample.left),
-            image(sample.right),
-            torch.where(valid, disparity, torch.zeros_like(disparity)),
-            valid,
-            _spatial_meta(sample, lambda x: _resize_nearest(x, self.size)),
+            image(sample.left), image(sample.right), disparity, valid,
+            _mark_no_match(meta, disparity),
         )
 
     def __repr__(self) -> str:
