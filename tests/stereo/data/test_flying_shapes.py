@@ -238,6 +238,18 @@ def test_difficulty_knobs_and_errors():
         Difficulty.at(1.5)
     with pytest.raises(ValueError, match="objects"):
         dataclasses.replace(hard, objects=(3, 1))
+    for field, value in (
+        ("noise_std", float("nan")),  # would render noise-free views
+        ("slant", float("nan")),
+        ("min_texture_scale", float("inf")),
+        ("object_radius", (0.1, float("inf"))),
+    ):
+        with pytest.raises(ValueError, match=f"{field} must be finite, got"):
+            dataclasses.replace(hard, **{field: value})
+    with pytest.raises(ValueError, match=r"objects must be integers.*\(2.5, 4\)"):
+        dataclasses.replace(hard, objects=(2.5, 4))
+    with pytest.raises(ValueError, match="photometric must be in \\[0, 1\\), got 1.5"):
+        dataclasses.replace(hard, photometric=1.5)
     none = dataclasses.replace(hard, objects=(0, 0))
     sample = FlyingShapes(length=1, size=SIZE, max_disparity=16, difficulty=none)[0]
     column_steps = sample.disparity[0, :, 1:] - sample.disparity[0, :, :-1]

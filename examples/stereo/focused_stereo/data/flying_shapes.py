@@ -28,7 +28,9 @@ Every left pixel has ground truth, so ``valid`` is all True.
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import numbers
 from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Protocol
@@ -114,15 +116,28 @@ class Difficulty:
         )
 
     def __post_init__(self) -> None:
+        # NaN fails no comparison below: NaN noise_std would quietly give noise-free views
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if not all(map(math.isfinite, value if isinstance(value, tuple) else (value,))):
+                raise ValueError(f"{field.name} must be finite, got {value}")
         low, high = self.objects
-        if not 0 <= low <= high:
-            raise ValueError(f"objects must be 0 <= min <= max, got {self.objects}")
+        integers = all(isinstance(n, numbers.Integral) for n in self.objects)
+        if not (integers and 0 <= low <= high):
+            raise ValueError(f"objects must be integers 0 <= min <= max, got {self.objects}")
         if not 0 < self.object_radius[0] <= self.object_radius[1]:
             raise ValueError(f"object_radius must be 0 < min <= max, got {self.object_radius}")
-        if self.slant < 0 or self.noise_std < 0 or not 0 <= self.photometric < 1:
-            raise ValueError("slant and noise_std must be >= 0 and photometric in [0, 1)")
+        if self.slant < 0 or self.noise_std < 0:
+            raise ValueError(
+                f"slant and noise_std must be >= 0, got {self.slant} and {self.noise_std}"
+            )
+        if not 0 <= self.photometric < 1:
+            raise ValueError(f"photometric must be in [0, 1), got {self.photometric}")
         if not (0 <= self.textureless <= 1 and 0 <= self.repetitive <= 1):
-            raise ValueError("textureless and repetitive are probabilities in [0, 1]")
+            raise ValueError(
+                "textureless and repetitive are probabilities in [0, 1], got "
+                f"{self.textureless} and {self.repetitive}"
+            )
         if self.min_texture_scale < 1:
             raise ValueError(f"min_texture_scale must be >= 1 px, got {self.min_texture_scale}")
         if not 0 <= self.contrast[0] <= self.contrast[1] <= 1:
