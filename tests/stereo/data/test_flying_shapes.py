@@ -257,7 +257,10 @@ def test_difficulty_knobs_and_errors():
     for bad in (
         {"split": "val"},
         {"length": -1},
+        {"length": 2.7},  # was truncated to 2
         {"size": (1, 5)},
+        {"size": (16.9, 32.5)},  # was truncated to 16x32
+        {"size": (16,)},
         {"max_disparity": 0},
         {"seed": -1},
     ):

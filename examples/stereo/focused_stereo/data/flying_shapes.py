@@ -68,6 +68,10 @@ _TEXTURELESS_STD = 0.01
 _OCCLUSION_EPS = 1e-3
 
 
+def _is_int(value: object) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
 # ----------------------------------------------------------------------------------------------
 # Difficulty
 @dataclass(frozen=True)
@@ -122,7 +126,7 @@ class Difficulty:
             if not all(map(math.isfinite, value if isinstance(value, tuple) else (value,))):
                 raise ValueError(f"{field.name} must be finite, got {value}")
         low, high = self.objects
-        integers = all(isinstance(n, numbers.Integral) for n in self.objects)
+        integers = all(map(_is_int, self.objects))
         if not (integers and 0 <= low <= high):
             raise ValueError(f"objects must be integers 0 <= min <= max, got {self.objects}")
         if not 0 < self.object_radius[0] <= self.object_radius[1]:
@@ -680,11 +684,12 @@ class FlyingShapes(StereoDataset):
     ) -> None:
         if split not in _SPLITS:
             raise ValueError(f"split must be 'train' or 'test', got {split!r}")
-        if length < 0:
-            raise ValueError(f"length must be >= 0, got {length}")
+        # int() would quietly truncate a fractional length or size
+        if not _is_int(length) or length < 0:
+            raise ValueError(f"length must be an int >= 0, got {length!r}")
+        if len(size) != 2 or not all(map(_is_int, size)) or min(size) < 2:
+            raise ValueError(f"size must be two ints, at least 2x2, got {size!r}")
         height, width = int(size[0]), int(size[1])
-        if height < 2 or width < 2:
-            raise ValueError(f"size must be at least 2x2, got {size}")
         if not 0 < max_disparity < 2 * width:
             raise ValueError(f"max_disparity must be in (0, 2 * width), got {max_disparity}")
         super().__init__(transform=transform, seed=seed)
