@@ -81,13 +81,14 @@ class Difficulty:
     Attributes:
         objects: (min, max) number of foreground objects.
         object_radius: (min, max) object radius as a fraction of ``min(H, W)``.
-        slant: largest disparity gradient of a plane, as a fraction of ``max_disparity / W``
-            per pixel (0 gives fronto-parallel planes).
+        slant: largest disparity gradient of a plane along x and along y, as a fraction of
+            ``max_disparity / W`` per pixel, and at most 0.5 (0 gives fronto-parallel planes).
         noise_std: standard deviation of the sensor noise added to each view (independent,
             zero-mean, uniform: as cheap as possible to draw).
         photometric: magnitude of the right view's gain / bias / gamma difference.
         textureless: probability that a foreground object has a flat colour.
-        repetitive: probability that a layer carries a fine periodic pattern.
+        repetitive: probability that a layer that is not flat carries a fine periodic pattern
+            (so ``(1 - textureless) * repetitive`` for a foreground object).
         min_texture_scale: finest texture period / noise spacing in pixels.
         contrast: (min, max) colour contrast of a texture.
     """
