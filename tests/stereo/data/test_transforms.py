@@ -23,8 +23,8 @@ def make_sample(height=8, width=12, seed=0):
 
 
 @pytest.mark.parametrize("transform", [T.RandomCrop, T.Resize])
-@pytest.mark.parametrize("size", [(0, 0), (5, 0), (-2, 7)])
-def test_an_empty_or_negative_size_is_refused(transform, size):
+@pytest.mark.parametrize("size", [(0, 0), (5, 0), (-2, 7), (5.9, 7), (4, 4, 4), (True, 4)])
+def test_an_empty_negative_or_fractional_size_is_refused(transform, size):
     with pytest.raises(ValueError, match="size must be a positive"):
         transform(size)
 

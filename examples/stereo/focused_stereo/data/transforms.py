@@ -15,6 +15,7 @@ original resolution after :class:`Resize`.
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
@@ -87,11 +88,12 @@ def _mark_no_match(meta: dict[str, Any], disparity: torch.Tensor) -> dict[str, A
 
 
 def _positive_size(what: str, size: tuple[int, int]) -> tuple[int, int]:
-    """``(height, width)`` as ints; ValueError unless both are positive (an empty output)."""
-    height, width = int(size[0]), int(size[1])
-    if height <= 0 or width <= 0:
-        raise ValueError(f"{what} size must be a positive [height, width], got {list(size)}")
-    return height, width
+    """``(height, width)`` as ints; ValueError unless both are positive (an empty output) ints
+    (int() would quietly truncate a fraction)."""
+    ints = all(isinstance(n, numbers.Integral) and not isinstance(n, bool) for n in size)
+    if len(size) != 2 or not ints or min(size) <= 0:
+        raise ValueError(f"{what} size must be a positive [height, width] of ints, got {size!r}")
+    return int(size[0]), int(size[1])
 
 
 class RandomCrop:
