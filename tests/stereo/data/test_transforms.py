@@ -119,8 +119,9 @@ def test_photometric_noise_level_and_errors():
     assert 0 < (out.left - 0.5).std() <= 0.05
     with pytest.raises(ValueError, match="brightness"):
         T.PhotometricAugment(brightness=1.5)
-    with pytest.raises(ValueError, match="noise"):
-        T.PhotometricAugment(noise=-1)
+    for noise in (float("nan"), float("inf"), -1):  # NaN added no noise, inf binarised
+        with pytest.raises(ValueError, match=f"noise must be finite and >= 0, got {noise}"):
+            T.PhotometricAugment(noise=noise)
 
 
 @pytest.mark.parametrize("size", [(4, 6), (16, 30), (8, 24)])

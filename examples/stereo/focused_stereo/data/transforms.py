@@ -15,6 +15,7 @@ original resolution after :class:`Resize`.
 
 from __future__ import annotations
 
+import math
 import numbers
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
@@ -170,8 +171,8 @@ class PhotometricAugment:
         ):
             if not 0.0 <= value < 1.0:
                 raise ValueError(f"{name} magnitude must be in [0, 1), got {value}")
-        if noise < 0:
-            raise ValueError(f"noise must be >= 0, got {noise}")
+        if not 0 <= noise < math.inf:  # NaN would quietly add no noise, inf binarise the views
+            raise ValueError(f"noise must be finite and >= 0, got {noise}")
         self.brightness, self.contrast, self.gamma = brightness, contrast, gamma
         self.colour, self.noise, self.asymmetric = colour, noise, asymmetric
         self.generator = generator
