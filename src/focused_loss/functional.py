@@ -219,7 +219,7 @@ def focused_l1_loss(
     logit_penalty: float = DEFAULT_LOGIT_PENALTY,
     validate_args: bool = True,
 ) -> Tensor:
-    r"""Focused L1 (Laplacian) loss, eq. (12) of Xiao, Sun & Yang.
+    r"""Focused L1 (Laplacian) loss, eqs. (17)-(19) of Xiao, Sun & Yang.
 
     .. math::
 

@@ -81,7 +81,7 @@ class FocusedL1(_FocusedBase):
                  \;\big[+ \log 2 + \log Z\big]_{\text{full}}
 
     With :math:`b(c) = 5 - 4c`, :math:`p(c) \propto c` (the defaults) and ``logit_penalty=0`` this
-    is eq. (12) of Xiao, Sun & Yang, "Confidence Inference for Focused Learning in Stereo
+    is eqs. (17)-(19) of Xiao, Sun & Yang, "Confidence Inference for Focused Learning in Stereo
     Matching". The default ``logit_penalty=0.003`` adds a weak ridge on the confidence logit that
     keeps the optimal logit finite, so that trained confidences neither saturate nor rank errors
     backwards (:func:`focused_loss.functional.focused_l1_loss` says why). Pixels the network
