@@ -234,8 +234,8 @@ def focused_l1_loss(
     where the sigmoid saturates, its gradient :math:`c (1 - c)` vanishes, and a pixel that turns
     out to be wrong can no longer be pulled back; on shared weights the confidence can come out
     inverted. The ridge makes the optimum finite for every error and strictly decreasing in it,
-    and moves it little where the paper's optimum is interior (by less than 0.01 for errors in
-    [0.3, 0.9] at the default :math:`\lambda`; see :doc:`/concepts`).
+    and moves it little where the paper's optimum is interior (by less than 0.01 where that
+    optimum lies in [0.3, 0.9], at the default :math:`\lambda`; see :doc:`/concepts`).
     ``logit_penalty=0`` is the paper's loss exactly.
 
     The loss is differentiable twice and more (eager mode): with ``create_graph=True`` the

@@ -272,18 +272,19 @@ def test_penalised_optimum_is_interior_and_never_beaten_on_a_logit_grid(error, g
     assert _loss_at(e, c_star, vmap, prior, penalty).item() <= values.min().item() + 1e-7
 
 
-@pytest.mark.parametrize("gamma", [0.0, 0.5, 1.0, 2.0])
+@pytest.mark.parametrize("gamma", [0.0, 0.5, 1.0, 2.0, 5.0])
 def test_penalised_optimum_ranks_every_error(gamma):
-    # The paper's optimum is 1 for every e <= 1 + gamma / 4, so it cannot order those errors;
-    # with the ridge it strictly decreases, and optima in (0.3, 0.9) move by less than 0.03.
-    e = torch.linspace(0.0, 20.0, 201, dtype=torch.float64)
+    # The paper's optimum is 1 for every e <= 1 + gamma / 4 (and only there), so it cannot order
+    # those errors; with the ridge it strictly decreases, and, as the docs say, where the paper's
+    # optimum lies in [0.3, 0.9] it moves by less than 0.01 (0.0099 at gamma = 0, c = 0.3).
+    e = torch.linspace(0.0, 20.0, 2001, dtype=torch.float64)
     paper = optimal_confidence(e, prior=PowerPrior(gamma), logit_penalty=0.0)
     ridge = optimal_confidence(e, prior=PowerPrior(gamma))
-    assert (paper[e <= 1.0 + gamma / 4.0] == 1.0).all()
+    assert torch.equal(paper == 1.0, e <= 1.0 + gamma / 4.0)
     assert (ridge.diff() < 0).all()
-    interior = (paper > 0.3) & (paper < 0.9)
-    assert interior.sum() > 10
-    assert (ridge[interior] - paper[interior]).abs().max() < 0.03
+    interior = (paper >= 0.3) & (paper <= 0.9)
+    assert interior.sum() > 100
+    assert (ridge[interior] - paper[interior]).abs().max() < 0.01
 
 
 def test_nan_error_is_refused_and_inf_is_the_limit():
