@@ -204,6 +204,25 @@ def test_uniform_prior_interior_optimum():
     torch.testing.assert_close(c, (5.0 - e) / 4.0)
 
 
+@pytest.mark.parametrize("vmap", [LinearVariance(4.0, 5.0), ExponentialVariance(0.5, 4.0)])
+def test_the_map_range_sets_the_scale_of_the_optimum(vmap):
+    # The docs' "Variance maps": with gamma = 0 and no ridge b(c*) is the error clipped to
+    # [b_min, b_max], for any map; a positive gamma moves b(c*) below that and keeps ordering
+    # the errors above b_max; the ridge keeps ordering those below b_min.
+    e = torch.tensor([0.05, 0.2, 0.4, 1.0, 2.0, 3.0, 4.5, 6.0, 10.0, 20.0], dtype=torch.float64)
+    clipped = e.clamp(vmap.b_min, vmap.b_max)
+    b = vmap(optimal_confidence(e, variance=vmap, prior=UniformPrior(), logit_penalty=0.0))
+    torch.testing.assert_close(b, clipped, atol=1e-5, rtol=0.0)
+    c = optimal_confidence(e, variance=vmap, prior=PowerPrior(1.0), logit_penalty=0.0)
+    assert torch.all(vmap(c) <= clipped + 1e-6)
+    above = e > vmap.b_max
+    assert (c[above].diff() < 0).all() and (c[above] > 0.05).all()
+    below = e < vmap.b_min
+    assert (c[below] == 1.0).all()
+    ridge = optimal_confidence(e, variance=vmap, prior=UniformPrior())
+    assert (ridge[below].diff() < 0).all() and (ridge[below] > 0.95).all()
+
+
 @given(
     st.floats(0.0, 50.0) | st.floats(0.0, 1e300),  # huge errors: (k e)^2 would overflow
     st.floats(0.0, 6.0),
