@@ -52,7 +52,7 @@ def loss_curves(error, gamma, *, k=4.0, a=5.0, num=400):
 
 
 def loss_figure(path):
-    """The paper's figure 3: loss against confidence, small and large error, gamma 0 and 1."""
+    """The paper's Figure 2: loss against confidence, small and large error, gamma 0 and 1."""
     fig, axes = plt.subplots(1, len(GAMMAS), figsize=(9.0, 3.6), sharey=True)
     for ax, gamma in zip(axes, GAMMAS, strict=True):
         for error in ERRORS:
