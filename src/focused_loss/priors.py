@@ -25,6 +25,7 @@ import torch
 from torch import Tensor
 
 from ._checks import FLOAT32_MAX, real_parameter
+from ._derivative import elementwise_derivative
 from ._registry import Registry
 
 __all__ = [
@@ -67,17 +68,13 @@ class Prior(ABC):
         """Derivative of :meth:`neg_log_prob` with respect to ``logits`` if they are given, else
         with respect to ``confidence``.
 
-        The default uses autograd; built-in priors override it with the closed form.
+        The default uses autograd (forward mode under :func:`torch.compile`); built-in priors
+        override it with the closed form.
         """
-        with torch.enable_grad():
-            if logits is None:
-                c = confidence.detach().requires_grad_(True)
-                (grad,) = torch.autograd.grad(self.neg_log_prob(c).sum(), c)
-            else:
-                z = logits.detach().requires_grad_(True)
-                value = self.neg_log_prob(torch.sigmoid(z), logits=z)
-                (grad,) = torch.autograd.grad(value.sum(), z)
-        return grad
+        if logits is None:
+            return elementwise_derivative(self.neg_log_prob, confidence)
+        return elementwise_derivative(
+            lambda z: self.neg_log_prob(torch.sigmoid(z), logits=z), logits)
 
     def loss_terms(
         self,

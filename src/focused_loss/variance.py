@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from ._checks import FLOAT32_TINY, real_parameter
+from ._derivative import elementwise_derivative
 from ._registry import Registry
 
 __all__ = [
@@ -65,13 +66,11 @@ class VarianceMap(ABC):
     def grad_log_b(self, confidence: Tensor) -> Tensor:
         """:math:`\\frac{d}{dc} \\log b(c)`, elementwise.
 
-        The default differentiates :meth:`log_b` with autograd; built-in maps override it with the
-        closed form, which the fused loss kernels call once per forward.
+        The default differentiates :meth:`log_b` with autograd (forward mode under
+        :func:`torch.compile`); built-in maps override it with the closed form, which the fused
+        loss kernels call once per forward.
         """
-        with torch.enable_grad():
-            c = confidence.detach().requires_grad_(True)
-            (grad,) = torch.autograd.grad(self.log_b(c).sum(), c)
-        return grad
+        return elementwise_derivative(self.log_b, confidence)
 
     def loss_terms(
         self, confidence: Tensor, *, complement: Tensor | None = None

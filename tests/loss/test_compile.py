@@ -6,12 +6,23 @@ without inductor, so these tests are fast and check exactly what Dynamo traced.
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 from torch import nn
 from torch._dynamo.testing import CompileCounter
 
-from focused_loss import BetaPrior, FocusedL1, FocusedL2, MaskedL1, MultiScaleLoss, PowerPrior
+from focused_loss import (
+    BetaPrior,
+    FocusedL1,
+    FocusedL2,
+    MaskedL1,
+    MultiScaleLoss,
+    PowerPrior,
+    Prior,
+    VarianceMap,
+)
 
 
 @pytest.fixture(autouse=True)
@@ -115,6 +126,54 @@ def test_new_shapes_compile_at_most_once_more():
         batch = _batch(0, shape)
         torch.testing.assert_close(compiled(*batch), model(*batch))
     assert counter.frame_count <= 2
+
+
+class _ExponentialPrior(Prior):
+    """A user's prior with only the abstract methods: its gradient is the generic default."""
+
+    def neg_log_prob(self, confidence, *, logits=None):
+        return -2.0 * (confidence if logits is None else torch.sigmoid(logits))
+
+    @property
+    def log_normalizer(self):
+        return math.log(math.expm1(2.0) / 2.0)
+
+
+class _QuadraticVariance(VarianceMap):
+    """A user's map with only the abstract methods: b = 5 - 4 c^2."""
+
+    b_min, b_max = 1.0, 5.0
+
+    def __call__(self, confidence):
+        return 5.0 - 4.0 * confidence.square()
+
+
+USER_CASES = {
+    "user_prior_logits": lambda: _Head(FocusedL1(prior=_ExponentialPrior())),
+    "user_map_confidence": lambda: _Head(FocusedL2(variance=_QuadraticVariance())),
+    "user_both_multiscale": lambda: _Head(MultiScaleLoss(
+        FocusedL1(variance=_QuadraticVariance(), prior=_ExponentialPrior()), weights=[1.0, 0.5]),
+        scales=2),
+}
+
+
+@pytest.mark.parametrize("backend", ["counter", "aot_eager"])
+@pytest.mark.parametrize("case", USER_CASES)
+def test_a_user_prior_or_map_compiles_as_one_graph(case, backend):
+    # Their generic gradients used torch.autograd.grad, which Dynamo refuses in a full graph
+    # and which, traced in pieces, replayed the checkpoint region and failed on its cache.
+    model = USER_CASES[case]()
+    counter = CompileCounter()
+    compiled = torch.compile(model, backend=counter if backend == "counter" else backend,
+                             fullgraph=True)
+    batch = _batch(0)
+    got, got_grads = _loss_and_grads(compiled, batch)
+    want, want_grads = _loss_and_grads(model, batch)
+    torch.testing.assert_close(got, want)
+    for a, b in zip(got_grads, want_grads, strict=True):
+        torch.testing.assert_close(a, b)
+    if backend == "counter":
+        assert counter.frame_count == 1
 
 
 INDUCTOR_CASES = {
