@@ -67,7 +67,8 @@ class _FocusedBase(nn.Module):
     def extra_repr(self) -> str:
         return (
             f"variance={self.variance!r}, prior={self.prior!r}, reduction={self.reduction!r}, "
-            f"full={self.full}, logit_penalty={self.logit_penalty}"
+            f"full={self.full}, logit_penalty={self.logit_penalty}, "
+            f"validate_args={self.validate_args}"
         )
 
 
@@ -197,4 +198,4 @@ class MaskedL1(nn.Module):
         )
 
     def extra_repr(self) -> str:
-        return f"reduction={self.reduction!r}"
+        return f"reduction={self.reduction!r}, validate_args={self.validate_args}"

@@ -207,6 +207,14 @@ def test_module_equals_functional(name, reduction):
     )
 
 
+@pytest.mark.parametrize("module", [FocusedL1, FocusedL2, MaskedL1])
+def test_the_repr_tells_apart_modules_that_compute_differently(module):
+    # validate_args=False was missing: a module that skips the checks printed as one that runs
+    # them.
+    assert repr(module(validate_args=False)) != repr(module())
+    assert "validate_args=False" in repr(module(validate_args=False))
+
+
 @pytest.mark.parametrize("module", [FocusedL1, FocusedL2])
 def test_reduction_shapes_and_semantics(module):
     pred, target, logits, mask = _inputs()
