@@ -18,6 +18,7 @@ from torch import Tensor
 __all__ = [
     "bool_parameter",
     "broadcastable",
+    "choice_parameter",
     "int_parameter",
     "real_parameter",
     "tensor_parameter",
@@ -36,6 +37,20 @@ def bool_parameter(owner: str, name: str, value: object) -> bool:
     """
     if not isinstance(value, bool):
         raise TypeError(f"{owner}: {name} must be True or False, got {value!r}")
+    return value
+
+
+def choice_parameter(owner: str, name: str, value: object, choices: tuple[str, ...]) -> str:
+    """``value``, checked to be one of the strings ``choices`` (such as a reduction).
+
+    Raises:
+        TypeError: ``value`` is not a string.
+        ValueError: ``value`` is none of ``choices``.
+    """
+    if not isinstance(value, str):
+        raise TypeError(f"{owner}: {name} must be a string, got {type(value).__name__}")
+    if value not in choices:
+        raise ValueError(f"{owner}: {name} must be one of {choices}, got {name}={value!r}")
     return value
 
 

@@ -88,6 +88,7 @@ from torch.utils.checkpoint import (
 from ._checks import (
     bool_parameter,
     broadcastable,
+    choice_parameter,
     real_parameter,
     tensor_parameter,
     tensor_values,
@@ -160,8 +161,7 @@ def reduce_loss(
         >>> reduce_loss(loss, torch.zeros(4, dtype=torch.bool))
         tensor(0.)
     """
-    if reduction not in _REDUCTIONS:
-        raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
+    choice_parameter("reduce_loss", "reduction", reduction, _REDUCTIONS)
     tensor_parameter("reduce_loss", "loss", loss)
     bool_parameter("reduce_loss", "weighted", weighted)
     if weight is not None:
@@ -276,7 +276,7 @@ def focused_l1_loss(
     Raises:
         TypeError: an input that is not a tensor or has a wrong dtype (``pred``, ``confidence``
             and ``logits`` floating point, ``target`` real, ``mask`` bool or floating point),
-            or a flag that is not a bool.
+            a flag that is not a bool, or a reduction that is not a string.
         ValueError: for shape mismatches, for giving both or neither of ``confidence`` and
             ``logits``, for an unknown reduction, and (with ``validate_args``, on the CPU) for
             bad values.
@@ -403,8 +403,7 @@ def _focused(
     validate_args: bool,
     name: str,
 ) -> Tensor:
-    if reduction not in _REDUCTIONS:
-        raise ValueError(f"{name}: reduction must be one of {_REDUCTIONS}, got {reduction!r}")
+    choice_parameter(name, "reduction", reduction, _REDUCTIONS)
     confidence_input = _check_inputs(name, kind, pred, target, confidence, logits, mask)
     bool_parameter(name, "full", full)
     bool_parameter(name, "validate_args", validate_args)

@@ -7,7 +7,7 @@ from collections.abc import Callable
 from torch import Tensor, nn
 
 from . import functional as F
-from ._checks import bool_parameter, real_parameter
+from ._checks import bool_parameter, choice_parameter, real_parameter
 from .functional import _REDUCTIONS, Reduction
 from .priors import Prior
 from .priors import resolve as resolve_prior
@@ -15,12 +15,6 @@ from .variance import VarianceMap
 from .variance import resolve as resolve_variance
 
 __all__ = ["FocusedL1", "FocusedL2", "MaskedL1"]
-
-
-def _check_reduction(reduction: str) -> None:
-    # Checked at construction too, so a typo fails where the module is built, not at first call.
-    if reduction not in _REDUCTIONS:
-        raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}")
 
 
 class _FocusedBase(nn.Module):
@@ -39,11 +33,13 @@ class _FocusedBase(nn.Module):
         validate_args: bool = True,
     ) -> None:
         super().__init__()
-        _check_reduction(reduction)
+        owner = type(self).__name__
+        # Checked at construction too, so a typo fails where the module is built, not at first
+        # call.
+        choice_parameter(owner, "reduction", reduction, _REDUCTIONS)
+        self.reduction = reduction
         self.variance = resolve_variance(variance)
         self.prior = resolve_prior(prior)
-        owner = type(self).__name__
-        self.reduction = reduction
         self.full = bool_parameter(owner, "full", full)
         self.logit_penalty = real_parameter(owner, "logit_penalty", logit_penalty, at_least=0.0,
                                             float32=True)
@@ -179,9 +175,10 @@ class MaskedL1(nn.Module):
 
     def __init__(self, *, reduction: Reduction = "mean", validate_args: bool = True) -> None:
         super().__init__()
-        _check_reduction(reduction)
+        owner = type(self).__name__
+        choice_parameter(owner, "reduction", reduction, _REDUCTIONS)
         self.reduction = reduction
-        self.validate_args = bool_parameter(type(self).__name__, "validate_args", validate_args)
+        self.validate_args = bool_parameter(owner, "validate_args", validate_args)
 
     def forward(
         self,

@@ -561,10 +561,14 @@ def test_bad_inputs_raise_with_names_and_shapes():
     # An integer target is a number like any other (as for F.l1_loss).
     torch.testing.assert_close(loss(pred, target.round().long(), logits=logits),
                                loss(pred, target.round(), logits=logits))
-    with pytest.raises(ValueError, match="reduction"):
-        FocusedL1(reduction="avg")
-    with pytest.raises(ValueError, match="reduction"):
-        FF.focused_l2_loss(pred, target, logits=logits, reduction="avg")
+    # Every owner names itself and the argument, the module at construction as the function.
+    for build in (lambda r: FocusedL1(reduction=r), lambda r: MaskedL1(reduction=r),
+                  lambda r: FF.focused_l2_loss(pred, target, logits=logits, reduction=r),
+                  lambda r: FF.reduce_loss(target, reduction=r)):
+        with pytest.raises(ValueError, match=r"^\w+: reduction must be one of .*reduction='avg'"):
+            build("avg")
+        with pytest.raises(TypeError, match=r"^\w+: reduction must be a string, got list"):
+            build(["mean"])
 
 
 _T = torch.ones(1, 1, 4, 4)
