@@ -23,6 +23,11 @@ class Registry(Generic[T]):
 
     def register(self, name: str, factory: Callable[[], T]) -> None:
         """Register ``factory`` (called with no arguments) under ``name``."""
+        if not isinstance(name, str) or not name:
+            raise TypeError(f"a {self._kind} name must be a non-empty str, got {name!r}")
+        if not callable(factory):
+            raise TypeError(f"{self._kind} {name!r}: the factory must be callable, got "
+                            f"{type(factory).__name__}")
         if name in self._factories:
             raise ValueError(f"{self._kind} {name!r} is already registered")
         self._factories[name] = factory
@@ -33,13 +38,19 @@ class Registry(Generic[T]):
 
     def get(self, name: str) -> T:
         """A fresh default instance of the object registered under ``name``."""
+        if not isinstance(name, str):
+            raise TypeError(f"a {self._kind} name must be a str, got {type(name).__name__}")
         try:
             factory = self._factories[name]
         except KeyError:
             raise ValueError(
                 f"unknown {self._kind} {name!r}; available: {', '.join(self.available())}"
             ) from None
-        return factory()
+        made = factory()
+        if not isinstance(made, self._base):  # a user's factory: caught here, not in a kernel
+            raise TypeError(f"the {self._kind} registered as {name!r} made a "
+                            f"{type(made).__name__}, not a {self._base.__name__}")
+        return made
 
     def resolve(self, spec: str | T) -> T:
         """Return ``spec`` itself if it is already an instance, else look the name up."""

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 
 import torch
 from torch import Tensor
@@ -28,6 +29,7 @@ __all__ = [
     "VarianceMap",
     "available",
     "get",
+    "register",
     "resolve",
 ]
 
@@ -267,6 +269,21 @@ def available() -> list[str]:
 def get(name: str) -> VarianceMap:
     """The variance map registered under ``name``, with its default parameters."""
     return _REGISTRY.get(name)
+
+
+def register(name: str, factory: Callable[[], VarianceMap]) -> None:
+    """Make ``name`` stand for the variance map ``factory()`` returns, wherever a variance map
+    may be given as a string (:func:`get`, the losses, :func:`~focused_loss.optimal_confidence`).
+
+    ``factory`` is called with no arguments at every lookup: a class with defaults, or a
+    ``lambda`` that fixes parameters. Names are global to the process, and registering one twice
+    is refused. :doc:`/extending` has an example.
+
+    Raises:
+        TypeError: ``name`` is not a non-empty str, or ``factory`` is not callable.
+        ValueError: ``name`` is already registered.
+    """
+    _REGISTRY.register(name, factory)
 
 
 def resolve(spec: str | VarianceMap) -> VarianceMap:

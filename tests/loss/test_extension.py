@@ -132,3 +132,50 @@ def test_a_map_with_its_own_loss_terms_matches_the_formula_of_record(from_logits
                            confidence_input, from_logits, True, variance=_OwnTerms())
     for a, b in zip(fused, of_record, strict=True):
         torch.testing.assert_close(a, b)
+
+
+@pytest.fixture
+def registered():
+    """Names the test registers, removed afterwards: the registries are global to the process."""
+    added: list[tuple[object, str]] = []
+    yield lambda module, name, factory: (module.register(name, factory),
+                                         added.append((module, name)))
+    for module, name in added:
+        module._REGISTRY._factories.pop(name)
+
+
+def test_a_registered_prior_and_map_are_found_by_name(registered):
+    from focused_loss import FocusedL1, optimal_confidence, priors, variance
+
+    registered(priors, "doubled", _DoubledPower)
+    registered(variance, "narrow", lambda: LinearVariance(k=1.0, a=2.0))
+    assert "doubled" in priors.available() and "narrow" in variance.available()
+    by_name = FocusedL1(prior="doubled", variance="narrow")
+    assert type(by_name.prior) is _DoubledPower and by_name.variance.a == 2.0
+    pred, target, logits = torch.zeros(4), torch.tensor([0.1, 0.5, 1.0, 3.0]), torch.zeros(4)
+    direct = FocusedL1(prior=_DoubledPower(), variance=LinearVariance(k=1.0, a=2.0))
+    assert by_name(pred, target, logits=logits) == direct(pred, target, logits=logits)
+    torch.testing.assert_close(
+        optimal_confidence(target, variance="narrow", prior="doubled"),
+        optimal_confidence(target, variance=LinearVariance(k=1.0, a=2.0), prior=_DoubledPower()))
+
+
+def test_registering_refuses_what_a_lookup_could_not_use(registered):
+    from focused_loss import priors
+
+    registered(priors, "doubled", _DoubledPower)
+    with pytest.raises(ValueError, match="prior 'doubled' is already registered"):
+        priors.register("doubled", PowerPrior)
+    with pytest.raises(ValueError, match="prior 'power' is already registered"):
+        priors.register("power", PowerPrior)
+    with pytest.raises(TypeError, match="prior name must be a non-empty str"):
+        priors.register("", PowerPrior)
+    with pytest.raises(TypeError, match="prior 'p2': the factory must be callable"):
+        priors.register("p2", PowerPrior())
+    with pytest.raises(TypeError, match="prior name must be a str, got list"):
+        priors.get(["power"])  # was a bare "unhashable type"
+    # A factory that makes something else is caught at the lookup, not inside a kernel.
+    registered(priors, "not-a-prior", lambda: LinearVariance())
+    with pytest.raises(TypeError, match="prior registered as 'not-a-prior' made a "
+                       "LinearVariance, not a Prior"):
+        priors.get("not-a-prior")
