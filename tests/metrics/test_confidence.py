@@ -156,6 +156,15 @@ def test_optimal_auc_limits_and_integral():
     assert float(torch.trapezoid(oracle, p)) == pytest.approx(optimal_auc(eps), abs=1e-9)
 
 
+@pytest.mark.parametrize("eps", [1e-12, 1e-9, 1e-8, 3e-8, 1e-6, 1e-4, 0.00099, 0.0011, 0.02])
+def test_optimal_auc_keeps_its_precision_at_small_error_rates(eps):
+    # eps + (1 - eps) ln(1 - eps) cancels to about eps^2 / 2; its series has positive terms only
+    series = sum(eps**k / (k * (k - 1)) for k in range(2, 40))
+    assert optimal_auc(eps) == pytest.approx(series, rel=1e-12, abs=0)
+    assert float(optimal_auc(torch.tensor(eps, dtype=torch.float64))) == pytest.approx(
+        series, rel=1e-12, abs=0)
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 def test_oracle_is_the_empirical_optimum_and_near_the_closed_form(seed):
     conf, error, mask = tied_data(seed, n=20_000)

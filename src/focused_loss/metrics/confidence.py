@@ -37,6 +37,8 @@ Ties = Literal["average", "include", "sort"]
 AucConvention = Literal["densities", "from_zero"]
 _TIES = ("average", "include", "sort")
 _CONVENTIONS = ("densities", "from_zero")
+# optimal_auc sums its series below this error rate (relative truncation error < eps^5 / 21)
+_SERIES_BELOW = 1e-3
 
 
 def default_densities(device: torch.device | str | None = None) -> Tensor:
@@ -347,10 +349,16 @@ def optimal_auc(error_rate):
         ValueError: ``error_rate`` is NaN or outside ``[0, 1]``.
     """
     eps = _error_rates("optimal_auc", error_rate)
+    # The value is about eps^2 / 2, so eps + (1 - eps) ln(1 - eps) cancels: ln(1 - eps) errs by
+    # 1e-16 absolute (a negative AUC at eps = 1e-8), log1p by 2e-16 / eps relative. Below
+    # _SERIES_BELOW the series sum_k eps^k / (k (k - 1)), cut after eps^6, is accurate instead.
+    series = eps * eps * (1 / 2 + eps * (1 / 6 + eps * (1 / 12 + eps * (1 / 20 + eps / 30))))
     if isinstance(eps, Tensor):
-        rest = 1 - eps
-        return eps + torch.xlogy(rest, rest)
-    return eps + ((1 - eps) * math.log(1 - eps) if eps < 1.0 else 0.0)
+        closed = eps + torch.special.xlog1py(1 - eps, -eps)  # 0 * log1p(-1) = 0 at eps = 1
+        return torch.where(eps < _SERIES_BELOW, series, closed)
+    if eps < _SERIES_BELOW:
+        return series
+    return eps + ((1 - eps) * math.log1p(-eps) if eps < 1.0 else 0.0)
 
 
 def _error_rates(owner: str, error_rate: object) -> Tensor | float:
