@@ -174,9 +174,12 @@ class ConfidenceEvaluator(_SummedState):
       AUC of the oracle on the same density grid; ``"ratio"``: ``auc_opt / auc_avr`` (the
       paper's ratio, at most 1, exactly 1 for an oracle);
     - ``"auc_opt_closed_form"`` / ``"ratio_closed_form"``: the same with the paper's closed form
-      :func:`optimal_auc` over ``[0, 1]`` (the values its tables print; an oracle's ratio is not
-      1 but 1.017 at an error rate of 0.05, 0.995-1.003 between 0.3 and 0.9 and 0.20 at 0.01,
-      since the grid's trapezoids differ from the integral; see :func:`oracle_auc`);
+      :func:`optimal_auc` over ``[0, 1]``, per image and averaged (an oracle's ratio is not 1 but
+      1.017 at an error rate of 0.05, 0.995-1.003 between 0.3 and 0.9 and 0.20 at 0.01, since
+      the grid's trapezoids differ from the integral; see :func:`oracle_auc`). The paper's
+      tables print the closed form at a model's full-density error rate instead (its 1px Error:
+      0.1420 gives 0.0106), ``optimal_auc(error_rate)``; the closed form is convex, so the
+      per-image mean exceeds it wherever the images' error rates differ;
     - ``"auc_opt_pooled"`` / ``"ratio_pooled"``: with :func:`oracle_auc` at the pooled error
       rate;
     - ``"error_rate"``: pooled full-density error rate; ``"error_rate_mean"``: its per-image

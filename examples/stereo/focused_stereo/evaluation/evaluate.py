@@ -481,7 +481,8 @@ def _metrics(rows: dict[str, _Row], *, dataset_name: str, resolution: tuple[int,
             # The AUC_avr to beat: that of a confidence that carries no information.
             entry["auc_random"] = confidence["auc_random"]
             entry["auc_opt_pooled"] = confidence["auc_opt_pooled"]
-            # The paper's tables print the closed-form optimum over [0, 1] (optimal_auc).
+            # The paper's closed-form optimum over [0, 1] (optimal_auc), per image and averaged;
+            # its tables print optimal_auc(error_rate), one value per model.
             entry["auc_opt_closed_form"] = confidence["auc_opt_closed_form"]
             entry["ratio_closed_form"] = confidence["ratio_closed_form"]
             entry["error_rate"] = confidence["error_rate"]

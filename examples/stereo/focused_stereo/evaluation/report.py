@@ -108,7 +108,8 @@ def write_report(
             f"better, at most 1); a confidence that carries no information has AUC_avr = the "
             f"mean per-image error rate times the width the densities cover (`auc_random` in "
             f"metrics.json); AUCs {auc_convention}; `auc_opt_closed_form` in metrics.json is "
-            f"the paper's closed-form AUC_opt. D1: |d - d_gt| > 3 px and > 5 % of d_gt."
+            f"the per-image mean of the paper's closed-form AUC_opt. D1: |d - d_gt| > 3 px and "
+            f"> 5 % of d_gt."
         )
         lines.append("")
     lines.append(format_table(metrics["models"]))
