@@ -74,6 +74,7 @@ def test_bad_key_is_the_one_key_scheme():
     assert [bad_key(t) for t in (1, 1.0, 3.0, 5, 0.5, 0.25)] == [
         "bad1", "bad1", "bad3", "bad5", "bad0.5", "bad0.25"]
     assert bad_key(1.0000001) != bad_key(1.0)  # distinct thresholds, distinct keys
+    assert bad_key(-0.0) == bad_key(0) == "bad0"  # one threshold, one key
 
 
 def test_d1_needs_both_the_absolute_and_the_relative_bound():

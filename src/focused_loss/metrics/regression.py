@@ -36,7 +36,7 @@ def bad_key(threshold: float) -> str:
         >>> [bad_key(t) for t in (1, 3.0, 0.5)]
         ['bad1', 'bad3', 'bad0.5']
     """
-    text = repr(float(threshold))
+    text = repr(float(threshold) + 0.0)  # -0.0 + 0.0 = +0.0: the threshold 0, not "bad-0"
     return "bad" + text.removesuffix(".0")
 
 
