@@ -10,6 +10,7 @@ from focused_loss.metrics import (
     ConfidenceEvaluator,
     RegressionEvaluator,
     auc,
+    evaluators,
     optimal_auc,
     oracle_auc,
     oracle_roc_curve,
@@ -209,6 +210,27 @@ def test_binning_bound_is_attained():
     bound = torch.tensor(result["roc_bound"], dtype=torch.float64)
     torch.testing.assert_close(torch.maximum(*gaps), bound, rtol=0, atol=1e-12)
     assert float(bound.max()) > 0.1
+
+
+def test_a_large_batch_added_in_parts_gives_the_state_of_one_pass(monkeypatch):
+    # A batch above the part size is ranked in parts (memory per image); the state, and one
+    # warning naming every skipped image, are those of one pass.
+    conf, error, mask = images(7)
+    mask[[1, 5]] = False
+    whole = ConfidenceEvaluator()
+    with pytest.warns(RuntimeWarning, match="2 image"):
+        whole.update(conf, error, mask=mask)
+    monkeypatch.setattr(evaluators, "_IMAGES_PER_PASS", 3)
+    parts = ConfidenceEvaluator()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        parts.update(conf, error, mask=mask)
+    assert [str(w.message) for w in caught] == ["2 image(s) without a valid pixel skipped"]
+    assert_same_metrics(parts.compute(), whole.compute())
+    for key, value in whole.state_dict().items():  # sums over images: in another order
+        torch.testing.assert_close(parts.state_dict()[key], value, rtol=1e-12, atol=0, msg=key)
+    with pytest.raises(ValueError, match="same shape"):  # refused whole, not part by part
+        parts.update(conf, error[:5])
 
 
 def test_images_without_valid_pixels_are_skipped_with_a_warning():

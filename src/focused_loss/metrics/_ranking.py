@@ -11,7 +11,8 @@ every query; only the pixels of those buckets go on. Their confidences are mappe
 whose order is the float order, and a few histograms over successive digit groups of the key
 narrow each query down to its exact tie group (the pixels sharing one confidence value), together
 with the pixel count and value sum of everything ranked before it. Each pass is a ``bincount``, so
-the cost is linear in the number of pixels, with no data-dependent Python loop.
+the cost is linear in the number of pixels, plus histograms of fixed size per image (about 1 MB),
+with no data-dependent Python loop.
 """
 
 from __future__ import annotations

@@ -38,6 +38,9 @@ from focused_loss.metrics.regression import (
     d1_rule,
 )
 
+# Images of a batch that ConfidenceEvaluator.update ranks together (see there).
+_IMAGES_PER_PASS = 64
+
 
 class _SummedState:
     """State as named float64 tensors that add up over images."""
@@ -271,6 +274,24 @@ class ConfidenceEvaluator(_SummedState):
     @torch.no_grad()
     def update(self, confidence: Tensor, error: Tensor, mask: Tensor | None = None) -> None:
         """Add one image (``[H, W]``) or a batch (leading dimension = images)."""
+        tensors = [t for t in (confidence, error, mask) if t is not None]
+        batch = tensors[0].shape[0] if all(
+            isinstance(t, Tensor) and t.ndim >= 3 and t.shape == tensors[0].shape
+            for t in tensors) else 1
+        if batch <= _IMAGES_PER_PASS:  # also every input that _add will refuse
+            self._warn_skipped(self._add(confidence, error, mask))
+            return
+        # The exact ranking takes about 1 MB of histograms per image, whatever its size: 4000
+        # images of 64 pixels in one batch took 8 GB. A large batch is added in parts.
+        skipped = 0
+        for start in range(0, batch, _IMAGES_PER_PASS):
+            part = slice(start, start + _IMAGES_PER_PASS)
+            skipped += self._add(confidence[part], error[part],
+                                 None if mask is None else mask[part])
+        self._warn_skipped(skipped)
+
+    def _add(self, confidence: Tensor, error: Tensor, mask: Tensor | None) -> int:
+        """:meth:`update` for one part of a batch; returns the images skipped."""
         owner = "ConfidenceEvaluator.update"
         conf, err, image, num_images = as_images(owner, confidence, error, mask, per_image=True)
         valid = image < num_images
@@ -306,7 +327,7 @@ class ConfidenceEvaluator(_SummedState):
         pairs = pairs.view(self.num_bins, 2).to(state["hist_count"].device, torch.float64)
         state["hist_count"] += pairs.sum(1)
         state["hist_wrong"] += pairs[:, 1]
-        self._warn_skipped(num_images - num_seen)
+        return num_images - num_seen
 
     def binned_curve(self) -> tuple[Tensor, Tensor]:
         """Whole-dataset ROC from the histogram and its per-density error bound (float64)."""
