@@ -266,3 +266,19 @@ def test_difficulty_knobs_and_errors():
     ):
         with pytest.raises(ValueError):
             FlyingShapes(**{"length": 1, **bad})
+
+
+def test_sample_indices_are_integers_in_range():
+    data = FlyingShapes(length=3, size=(32, 64))
+    reference = data[2].left
+    for index in (np.int64(2), torch.tensor(2)):  # a NumPy int or a 0-d integer tensor
+        assert torch.equal(data[index].left, reference)
+    # True would load sample 1, a float index fail deep in the seeding with another message.
+    for bad in (True, 1.0, torch.tensor(1.0), "1"):
+        with pytest.raises(TypeError, match="FlyingShapes: a sample index must be an int"):
+            data[bad]
+    for index in (3, -1):
+        with pytest.raises(IndexError, match=f"index {index} out of range for 3 samples"):
+            data[index]
+    with pytest.raises(IndexError, match="index 10 out of range"):
+        data.scene(10)  # was the scene of a sample the dataset does not hold

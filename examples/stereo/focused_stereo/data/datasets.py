@@ -19,6 +19,7 @@ Adding a dataset is a subclass with a ``layout`` string (shown when files are mi
 from __future__ import annotations
 
 import numbers
+import operator
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -223,9 +224,28 @@ class StereoDataset(Dataset[StereoSample]):
         meta.update(self.extra_meta(index))
         return StereoSample(left, right, disparity, valid, meta)
 
-    def __getitem__(self, index: int) -> StereoSample:
+    def checked_index(self, index: Any) -> int:
+        """``index`` as an int in ``[0, len)``: an integer (NumPy's and 0-d tensors included),
+        not a bool (True would load sample 1) or a float.
+
+        Raises:
+            TypeError: not an integer.
+            IndexError: out of range (negative indices are refused, not counted from the end).
+        """
+        if isinstance(index, bool) or not hasattr(index, "__index__"):
+            raise TypeError(f"{type(self).__name__}: a sample index must be an int, got "
+                            f"{type(index).__name__}")
+        try:
+            index = operator.index(index)
+        except TypeError:  # e.g. a float tensor, which has __index__ but refuses it
+            raise TypeError(f"{type(self).__name__}: a sample index must be an int, got "
+                            f"{index!r}") from None
         if not 0 <= index < len(self):
             raise IndexError(f"index {index} out of range for {len(self)} samples")
+        return index
+
+    def __getitem__(self, index: int) -> StereoSample:
+        index = self.checked_index(index)
         sample = self.load(index)
         if self.transform is not None:
             sample = self.transform(sample, generator=self.generator(index))

@@ -707,7 +707,8 @@ class FlyingShapes(StereoDataset):
 
     def scene(self, index: int) -> Scene:
         """The scene of sample ``index`` (what :meth:`load` renders)."""
-        return sample_scene(self._rng(index), self.size, self.max_disparity, self.difficulty)
+        rng = self._rng(self.checked_index(index))  # index 10 of 3 samples is no sample's scene
+        return sample_scene(rng, self.size, self.max_disparity, self.difficulty)
 
     def load(self, index: int) -> StereoSample:
         rng = self._rng(index)
