@@ -67,16 +67,16 @@ def optimal_confidence(
     exactly as the losses compute it from logits (``focused_l1_loss(..., logits=z)``): it is
     evaluated at the logits of :math:`c = i / 128`, :math:`0 < i < 128`, and, beyond them, at a
     geometric progression in :math:`|z|` (ratio :math:`2^{1/4}`) out to where :math:`\sigma(z)`
-    rounds to 1 or 0 (:math:`z \approx 19` and :math:`-106` in float32, 39 and :math:`-747` in
-    float64). Each of the grid's two lowest local minima is refined between its neighbours:
-    where the loss's slope (the losses' own gradient) changes sign there, by bisection on the
-    slope to the dtype's resolution of :math:`z`; elsewhere (a plateau, the grid's end) by 40
-    golden-section steps on the value, and the grid point competes too. Beyond the grid
-    :math:`c` no longer changes, so the loss of every error there is a constant plus the same
-    function of :math:`z` (the prior's and the ridge's terms): one scalar search of each such
-    tail, out to the dtype's largest number, serves every element. The candidate with the lowest
-    loss wins. Without the ridge, where the loss falls (or stays level) out to the largest logit,
-    its limit :math:`c^* = 1` or 0 (an infinite logit) is the answer.
+    rounds to 1 or 0, with a margin of 2 (:math:`z \approx 19` and :math:`-106` in float32, 39
+    and :math:`-747` in float64). Each of the grid's two lowest local minima is refined between
+    its neighbours: where the loss's slope (the losses' own gradient) changes sign there, by
+    bisection on the slope to the dtype's resolution of :math:`z`; elsewhere (a plateau, the
+    grid's end) by 40 golden-section steps on the value, and the grid point competes too. Beyond
+    the grid :math:`c` no longer changes, so the loss of every error there is a constant plus the
+    same function of :math:`z` (the prior's and the ridge's terms): one scalar search of each
+    such tail, out to the dtype's largest number, serves every element. The candidate with the
+    lowest loss wins. Without the ridge, where the loss falls (or stays level) out to the largest
+    logit, its limit :math:`c^* = 1` or 0 (an infinite logit) is the answer.
 
     The result is a global minimiser over every logit of the dtype. The slope is accurate to the
     dtype's epsilon in its terms, while the loss's value cannot tell points apart within about
