@@ -65,6 +65,9 @@ Implementation notes, shared by every loss here:
   ``is_grads_batched=True`` or inside ``torch.func.vmap`` for batched vector-Jacobian products.
 * Computation runs in at least float32, also under :class:`torch.autocast`; gradients flow back in
   the inputs' dtypes.
+* Repeated calls on the same inputs give bit-identical results. A reduced value may differ in
+  its last bits with the number of intra-op threads (torch's sums split the work by thread); the
+  per-element values and the gradients do not.
 * Nothing here synchronises with the device. The value checks of ``validate_args=True`` (the
   default, as in :mod:`torch.distributions`) raise a ``ValueError`` on the CPU and run as an
   asynchronous device-side assert elsewhere; they are skipped inside :func:`torch.compile`.

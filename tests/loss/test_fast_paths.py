@@ -97,3 +97,22 @@ def test_batched_backward_leaves_the_saved_maps_alone(reduction):
     for i, single in enumerate(singles):
         for got, want in zip(batched, single, strict=True):
             torch.testing.assert_close(got[i], want)
+
+
+def test_per_element_values_and_gradients_do_not_depend_on_the_thread_count():
+    # As the module notes say: only a reduced value's last bits may (torch's sums split by thread).
+    gen = torch.Generator().manual_seed(0)
+    pred, target, logits = (torch.randn(1 << 18, generator=gen) for _ in range(3))
+    threads = torch.get_num_threads()
+    results = []
+    try:
+        for count in (1, 2):
+            torch.set_num_threads(count)
+            p, lg = pred.clone().requires_grad_(), logits.clone().requires_grad_()
+            FF.focused_l1_loss(p, target, logits=lg).backward()
+            per_element = FF.focused_l1_loss(pred, target, logits=logits, reduction="none")
+            results.append((per_element, p.grad, lg.grad))
+    finally:
+        torch.set_num_threads(threads)
+    for one, two in zip(*results, strict=True):
+        assert torch.equal(one, two)
