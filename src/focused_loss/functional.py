@@ -146,7 +146,8 @@ def reduce_loss(
         loss: per-element loss.
         weight: bool mask or non-negative float weights broadcastable to ``loss``;
             ``None`` weighs every element 1. In the denominator of "mean" a weight counts once per
-            element of ``loss`` it broadcasts to.
+            element of ``loss`` it broadcasts to. Float weights that require grad get their
+            gradient (the losses, by contrast, treat their mask as a constant).
         reduction: ``"mean"``, ``"sum"`` or ``"none"``.
         weighted: ``True`` if ``loss`` already includes the factor ``weight`` (the fused losses
             multiply it in), so that ``weight`` is used only to normalise the mean.

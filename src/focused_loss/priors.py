@@ -48,6 +48,9 @@ class Prior(ABC):
     for their own :meth:`neg_log_prob` only: in a subclass they fall back to the generic
     versions here (autograd of :meth:`neg_log_prob`), so a subclass that changes the value gets
     matching gradients, and may override the others again for speed.
+
+    A prior is not an :class:`~torch.nn.Module`: the built-in ones take plain numbers (a tensor
+    or ``nn.Parameter`` is refused), which stay fixed during training.
     """
 
     @abstractmethod

@@ -736,3 +736,12 @@ def test_meta_tensors_give_shapes_without_computing(loss_cls, generic, reduction
     assert loss.shape == (() if reduction == "mean" else (2, 1, 4, 4))
     (grad_pred,) = torch.autograd.grad(loss.sum(), pred, create_graph=True)
     assert grad_pred.shape == pred.shape and grad_pred.requires_grad
+
+
+def test_reduce_loss_gives_float_weights_their_gradient():
+    # As its docstring says, unlike the losses, whose mask is a constant.
+    loss = torch.tensor([1.0, 3.0], dtype=torch.float64)
+    weight = torch.tensor([1.0, 1.0], dtype=torch.float64, requires_grad=True)
+    FF.reduce_loss(loss, weight, "mean").backward()
+    # d/dw_i (sum w l / sum w) = (l_i - mean) / sum w
+    assert weight.grad.tolist() == [-0.5, 0.5]
