@@ -134,6 +134,33 @@ def test_a_map_with_its_own_loss_terms_matches_the_formula_of_record(from_logits
         torch.testing.assert_close(a, b)
 
 
+@pytest.mark.parametrize("variance", [LinearVariance(k=4.0, a=5.0), ExponentialVariance()],
+                         ids=repr)
+def test_a_built_in_maps_closed_form_grad_log_b_is_the_derivative_of_log_b(variance):
+    # Public methods: the fused kernels use loss_terms instead, so only a direct call sees them.
+    confidence = torch.tensor([0.0, 0.1, 0.5, 0.9, 1.0], dtype=torch.float64, requires_grad=True)
+    (expected,) = torch.autograd.grad(variance.log_b(confidence).sum(), confidence)
+    torch.testing.assert_close(variance.grad_log_b(confidence.detach()), expected)
+
+
+@pytest.mark.parametrize("prior", [PowerPrior(gamma=2.0), UniformPrior(), BetaPrior(2.5, 1.5)],
+                         ids=repr)
+@pytest.mark.parametrize("from_logits", [True, False])
+def test_a_built_in_priors_closed_form_gradient_is_the_derivative_of_neg_log_prob(
+    prior, from_logits
+):
+    logits = torch.tensor([-4.0, -0.5, 0.0, 1.5, 6.0], dtype=torch.float64)
+    confidence = torch.sigmoid(logits)
+    leaf = (logits if from_logits else confidence).clone().requires_grad_(True)
+    value = (prior.neg_log_prob(torch.sigmoid(leaf), logits=leaf) if from_logits
+             else prior.neg_log_prob(leaf))
+    # + 0 * leaf: the uniform prior's value is a constant without a graph.
+    (expected,) = torch.autograd.grad((value + 0.0 * leaf).sum(), leaf)
+    found = (prior.grad_neg_log_prob(confidence, logits=logits) if from_logits
+             else prior.grad_neg_log_prob(confidence))
+    torch.testing.assert_close(found, expected)
+
+
 @pytest.fixture
 def registered():
     """Names the test registers, removed afterwards: the registries are global to the process."""
