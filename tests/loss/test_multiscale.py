@@ -97,6 +97,21 @@ def test_divide_by_scale_settings():
     assert torch.all(full == 16.0)
 
 
+def test_divide_by_scale_on_an_adaptive_grid_divides_by_the_width_ratio():
+    # 6 x 9 to 3 x 3 is on no power-of-two grid; disparity is horizontal: W / w = 3, not H / h.
+    target = torch.full((1, 1, 6, 9), 6.0)
+    divided, _ = downsample_target(target, None, (3, 3), divide_by_scale=True)
+    assert torch.all(divided == 2.0)
+
+
+@pytest.mark.parametrize("mask", [torch.tensor([True, False]), torch.tensor([0.5, 0.0])],
+                         ids=["bool", "float"])
+def test_a_cell_without_a_valid_pixel_gets_target_zero_at_full_size_too(mask):
+    target = torch.tensor([3.0, 7.0]).view(1, 1, 1, 2)
+    coarse, _ = downsample_target(target, mask.view(1, 1, 1, 2), (1, 2))
+    assert coarse.view(-1).tolist() == [3.0, 0.0]
+
+
 def test_float_weights_give_weighted_average_and_max_weight():
     target = torch.tensor([[[[1.0, 3.0]]]])
     weights = torch.tensor([[[[1.0, 3.0]]]])
