@@ -371,3 +371,21 @@ def test_an_oracle_confidence_scores_ratio_one():
     result = ev.compute()
     assert result["ratio"] == pytest.approx(1.0, abs=1e-12)
     assert result["ratio_closed_form"] > 1.0
+
+
+def test_no_wrong_pixel_scores_every_ratio_one():
+    # 0 / 0: no error above the threshold anywhere, as auc_ratio reads it.
+    error = torch.full((2, 1, 4, 5), 0.5)
+    ev = ConfidenceEvaluator(threshold=1.0)
+    ev.update(torch.rand(2, 1, 4, 5, generator=torch.Generator().manual_seed(0)), error)
+    result = ev.compute()
+    assert result["auc_avr"] == 0.0
+    assert (result["ratio"], result["ratio_closed_form"], result["ratio_pooled"]) == (1.0,) * 3
+
+
+@pytest.mark.parametrize("bad", [-0.1, 1.1])
+def test_a_confidence_outside_the_unit_interval_is_refused(bad):
+    confidence = torch.full((1, 1, 2, 2), 0.5)
+    confidence[0, 0, 0, 0] = bad
+    with pytest.raises(ValueError, match=r"confidence must lie in \[0, 1\]"):
+        ConfidenceEvaluator().update(confidence, torch.zeros(1, 1, 2, 2))
