@@ -160,9 +160,12 @@ def test_optimal_auc_limits_and_integral():
 def test_optimal_auc_keeps_its_precision_at_small_error_rates(eps):
     # eps + (1 - eps) ln(1 - eps) cancels to about eps^2 / 2; its series has positive terms only
     series = sum(eps**k / (k * (k - 1)) for k in range(2, 40))
-    assert optimal_auc(eps) == pytest.approx(series, rel=1e-12, abs=0)
+    # Below 1e-3 optimal_auc sums the series itself (truncation < eps^5 / 21 relative); above,
+    # log1p errs by up to 2e-16 / eps relative.
+    rel = 1e-14 if eps < 1e-3 else 1e-12
+    assert optimal_auc(eps) == pytest.approx(series, rel=rel, abs=0)
     assert float(optimal_auc(torch.tensor(eps, dtype=torch.float64))) == pytest.approx(
-        series, rel=1e-12, abs=0)
+        series, rel=rel, abs=0)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
