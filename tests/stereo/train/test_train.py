@@ -271,6 +271,23 @@ def test_resume_refuses_another_configuration(straight_run, tiny_config):
         train(other, result.run_dir, resume=True, progress=False)
 
 
+@pytest.mark.parametrize(
+    ("override", "named"),
+    [
+        ("train.seed=1", r"train\.seed: 0 -> 1"),
+        ("train.batch_size=3", r"train\.batch_size: 2 -> 3"),
+        ("optim.lr=0.01", r"optim\.lr: 0\.001 -> 0\.01"),
+    ],
+)
+def test_resume_refuses_another_seed_batch_or_optimiser(straight_run, tiny_config, override,
+                                                        named):
+    # Each changes what the remaining steps compute (data order, batches, updates).
+    cfg, result = straight_run
+    other = tiny_config("data.length=6", "train.keep_checkpoints=5", override)
+    with pytest.raises(CheckpointError, match=named):
+        train(other, result.run_dir, resume=True, progress=False)
+
+
 def test_resume_without_checkpoint(tiny_config, tmp_path):
     with pytest.raises(CheckpointError, match="checkpoint not found"):
         train(tiny_config(), tmp_path, resume=True, progress=False)
