@@ -229,3 +229,14 @@ def test_study_needs_two_seeds_and_a_known_budget(tmp_path):
     with pytest.raises(ConfigError, match="unknown budget"):
         run_study(tmp_path, budget="huge")
     assert main(["study", "--seeds", "1", "--out", str(tmp_path)]) == 2
+
+
+def test_a_ratio_gap_around_zero_leaves_gamma0_best_confidence_undecided():
+    # gamma 0 - gamma 1 ratios [0.1, -0.11, 0.09]: an interval that holds 0
+    summary = summarize(_runs([2.0, 2.2, 2.1], [2.1, 2.31, 2.19], [2.0, 2.2, 2.1],
+                              {0.0: [0.7, 0.5, 0.71], 1.0: [0.6, 0.61, 0.62]}))
+    verdict = summary["verdicts"]["gamma0_best_confidence"]
+    low, high = verdict["ratio_difference"]["focused γ=1"]["ci95"]
+    assert low < 0 < high
+    assert verdict["per_gamma"] == {"focused γ=1": "undecided"}
+    assert verdict["verdict"] == "undecided"
