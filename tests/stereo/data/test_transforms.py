@@ -82,6 +82,16 @@ def test_random_crop_marks_matches_that_leave_the_cropped_view_on_flying_shapes(
         assert (out.meta["occluded"] >= out_of_crop).all()
 
 
+def test_random_crop_draws_every_window_position_including_the_last():
+    sample = make_sample()  # 8x12: a 5x7 crop has tops 0..3 and lefts 0..5
+    seen = set()
+    for seed in range(200):
+        out = T.RandomCrop((5, 7))(sample, generator=torch.Generator().manual_seed(seed))
+        seen.add(divmod(int(out.meta["index"][0, 0, 0]), 12))
+    assert {top for top, _ in seen} == set(range(4))
+    assert {left for _, left in seen} == set(range(6))
+
+
 def test_random_crop_constructor_generator_and_errors():
     sample = make_sample()
     a = T.RandomCrop((4, 4), generator=torch.Generator().manual_seed(1))(sample)
