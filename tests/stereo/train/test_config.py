@@ -100,6 +100,12 @@ def test_overrides_are_coerced_to_the_field_types():
         ("train.seed=-1", "config key 'train.seed' must be in [0, 2**63 - 1], got -1"),
         ("optim.milestones=[-5]", "config key 'optim.milestones' must be increasing steps >= 0"),
         ("optim.milestones=[10, 5]", "config key 'optim.milestones' must be increasing"),
+        ("optim.milestones=[5, 5]", "config key 'optim.milestones' must be increasing"),
+        ("optim.betas=[0.9, 1.0]", "config key 'optim.betas' must be in [0, 1), got (0.9, 1.0)"),
+        ("optim.weight_decay=-0.1", "config key 'optim.weight_decay' must be >= 0, got -0.1"),
+        ("data.holdout=-1", "config key 'data.holdout' must be >= 0, got -1"),
+        ("model.max_displacement=-1", "config key 'model.max_displacement' must be >= 0"),
+        ("train.iterations=-1", "config key 'train.iterations' must be >= 0, got -1"),
         ("loss", "not of the form section.key=value"),
         ("loss=1", "config key 'loss' is a section"),
         ("loss.gamma.x=1", "is a value, not a section"),
@@ -116,6 +122,12 @@ def test_bad_overrides_name_the_key(override, fragment):
 
 def test_largest_seed_is_accepted():
     assert load_config("cpu-small", overrides=[f"train.seed={2**63 - 1}"]).train.seed == 2**63 - 1
+
+
+def test_zero_steps_and_zero_displacement_are_accepted():
+    # 0 iterations: a run that only starts from init_from; 0 displacement: correlation at d = 0
+    cfg = load_config("cpu-small", overrides=["train.iterations=0", "model.max_displacement=0"])
+    assert (cfg.train.iterations, cfg.model.max_displacement) == (0, 0)
 
 
 def test_unknown_preset_lists_the_available_ones():
