@@ -8,6 +8,7 @@ from focused_stereo.data.datasets import StereoSample
 from focused_stereo.data.flying_shapes import FlyingShapes
 from focused_stereo.errors import ConfigError
 from focused_stereo.evaluation.evaluate import (
+    REGIONS,
     _metrics,
     _region_masks,
     _region_metrics,
@@ -111,6 +112,18 @@ def test_region_metrics_by_hand():
     without = _region_metrics(sums, has_confidence=False)
     assert without["textureless"] == {"pixels": 10, "epe": 1.0, "mean_confidence": None}
     assert without["hard_over_ordinary_confidence"] is None
+
+
+@pytest.mark.parametrize("empty", [0, 2])  # no hard pixels; no ordinary ones
+def test_region_ratio_without_pixels_of_a_kind_is_none(empty):
+    # A test set may have no occluded or textureless pixels at all, or nothing but them.
+    sums = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [20.0, 4.0, 16.0]],
+                        dtype=torch.float64)
+    if empty == 2:
+        sums = sums.flip(0)
+    regions = _region_metrics(sums, has_confidence=True)
+    assert regions["hard_over_ordinary_confidence"] is None
+    assert regions[REGIONS[empty]] == {"pixels": 0, "epe": None, "mean_confidence": None}
 
 
 def _stub_evaluation(stub_checkpoints, target, disparity, confidence, **kwargs):
