@@ -272,17 +272,9 @@ def get(name: str) -> VarianceMap:
 
 
 def register(name: str, factory: Callable[[], VarianceMap]) -> None:
-    """Make ``name`` stand for the variance map ``factory()`` returns, wherever a variance map
-    may be given as a string (:func:`get`, the losses, :func:`~focused_loss.optimal_confidence`).
-
-    ``factory`` is called with no arguments at every lookup: a class with defaults, or a
-    ``lambda`` that fixes parameters. Names are global to the process, and registering one twice
-    is refused. :doc:`/extending` has an example.
-
-    Raises:
-        TypeError: ``name`` is not a non-empty str, or ``factory`` is not callable.
-        ValueError: ``name`` is already registered.
-    """
+    """Make ``name`` stand for the variance map ``factory()`` returns, wherever a map may be given
+    as a string; as :func:`focused_loss.priors.register` does for priors (the same rules and
+    errors)."""
     _REGISTRY.register(name, factory)
 
 
