@@ -49,6 +49,12 @@ __all__ = [
 ]
 
 
+def is_integer(value: object) -> bool:
+    """Whether ``value`` is an integer (NumPy's included) and not a bool: the data's one test for
+    counts, sizes and seeds, which ``int()`` would quietly truncate from a float."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
 class StereoSample(NamedTuple):
     """One rectified stereo pair with left-view ground truth (see the module docstring)."""
 
@@ -118,7 +124,7 @@ class StereoDataset(Dataset[StereoSample]):
     ) -> None:
         self.transform = transform
         # numpy's SeedSequence would refuse a bad seed only at the first transformed sample.
-        if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
+        if not is_integer(seed) or seed < 0:
             raise ValueError(f"{type(self).__name__}: seed must be an int >= 0, got {seed!r}")
         self.seed = int(seed)
         self.epoch = 0

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import numbers
 from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Protocol
@@ -38,7 +37,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from focused_stereo.data.datasets import StereoDataset, StereoSample, Transform
+from focused_stereo.data.datasets import StereoDataset, StereoSample, Transform, is_integer
 
 __all__ = [
     "Checkers",
@@ -66,10 +65,6 @@ _TEXTURELESS_WINDOW = 7
 _TEXTURELESS_STD = 0.01
 # px; margin by which another surface must be in front (geometry runs in float32, error ~1e-4)
 _OCCLUSION_EPS = 1e-3
-
-
-def _is_int(value: object) -> bool:
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -127,7 +122,7 @@ class Difficulty:
             if not all(map(math.isfinite, value if isinstance(value, tuple) else (value,))):
                 raise ValueError(f"{field.name} must be finite, got {value}")
         low, high = self.objects
-        integers = all(map(_is_int, self.objects))
+        integers = all(map(is_integer, self.objects))
         if not (integers and 0 <= low <= high):
             raise ValueError(f"objects must be integers 0 <= min <= max, got {self.objects}")
         if not 0 < self.object_radius[0] <= self.object_radius[1]:
@@ -686,9 +681,9 @@ class FlyingShapes(StereoDataset):
         if split not in _SPLITS:
             raise ValueError(f"split must be 'train' or 'test', got {split!r}")
         # int() would quietly truncate a fractional length or size
-        if not _is_int(length) or length < 0:
+        if not is_integer(length) or length < 0:
             raise ValueError(f"length must be an int >= 0, got {length!r}")
-        if len(size) != 2 or not all(map(_is_int, size)) or min(size) < 2:
+        if len(size) != 2 or not all(map(is_integer, size)) or min(size) < 2:
             raise ValueError(f"size must be two ints, at least 2x2, got {size!r}")
         height, width = int(size[0]), int(size[1])
         if not 0 < max_disparity < 2 * width:

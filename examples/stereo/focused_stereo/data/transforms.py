@@ -16,14 +16,13 @@ original resolution after :class:`Resize`.
 from __future__ import annotations
 
 import math
-import numbers
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import torch
 import torch.nn.functional as F
 
-from focused_stereo.data.datasets import StereoSample, Transform
+from focused_stereo.data.datasets import StereoSample, Transform, is_integer
 
 __all__ = [
     "Compose",
@@ -91,7 +90,7 @@ def _mark_no_match(meta: dict[str, Any], disparity: torch.Tensor) -> dict[str, A
 def _positive_size(what: str, size: tuple[int, int]) -> tuple[int, int]:
     """``(height, width)`` as ints; ValueError unless both are positive (an empty output) ints
     (int() would quietly truncate a fraction)."""
-    ints = all(isinstance(n, numbers.Integral) and not isinstance(n, bool) for n in size)
+    ints = all(map(is_integer, size))
     if len(size) != 2 or not ints or min(size) <= 0:
         raise ValueError(f"{what} size must be a positive [height, width] of ints, got {size!r}")
     return int(size[0]), int(size[1])
