@@ -354,6 +354,15 @@ def _baseline(loaded: list[_Model], path: Path | None, name: str,
     return _Model(name, Path(path), module, cfg)
 
 
+def _ensembled(loaded: list[_Model], baseline: _Model | None) -> list[_Model]:
+    """The models that get an ensemble row with ``baseline``: every other one with confidence.
+    Rows are made and filled from this one list, never matched by name (a model named
+    "<other> + ensemble" would take the other's ensemble into its own row)."""
+    if baseline is None:
+        return []
+    return [model for model in loaded if model is not baseline and model.has_confidence]
+
+
 def _make_rows(loaded: list[_Model], baseline: _Model | None, *, threshold: float,
                convention: AucConvention, lrc: bool, device: torch.device) -> dict[str, _Row]:
     rows: dict[str, _Row] = {}
@@ -372,9 +381,8 @@ def _make_rows(loaded: list[_Model], baseline: _Model | None, *, threshold: floa
         add(model.name, model, "model" if model.has_confidence else None)
     for model in loaded if lrc else ():
         add(f"{model.name} + LRC", model, "left-right consistency")
-    for model in loaded if baseline is not None else ():
-        if model is not baseline and model.has_confidence:
-            add(f"{model.name} + ensemble", model, None)
+    for model in _ensembled(loaded, baseline):
+        add(f"{model.name} + ensemble", model, None)
     return rows
 
 
@@ -419,15 +427,12 @@ def _evaluate_pair(sample: StereoSample, loaded: list[_Model], rows: dict[str, _
                     target, valid, obj_map, regions)
     if baseline is not None:
         fallback = predictions[baseline.name].disparity
-        # The models _make_rows gave an ensemble row: looked up by name alone, a model named
-        # "<other> + ensemble" would take the other's ensemble into its own row.
-        for model in loaded:
-            if model is not baseline and model.has_confidence:
-                own = predictions[model.name]
-                ensembled = confidence_guided_ensemble(own.disparity, own.confidence, fallback,
-                                                       fraction=fraction)
-                _update(rows[f"{model.name} + ensemble"], ensembled.float(), None, target, valid,
-                        obj_map, regions)
+        for model in _ensembled(loaded, baseline):
+            own = predictions[model.name]
+            ensembled = confidence_guided_ensemble(own.disparity, own.confidence, fallback,
+                                                   fraction=fraction)
+            _update(rows[f"{model.name} + ensemble"], ensembled.float(), None, target, valid,
+                    obj_map, regions)
     return [PanelRow(m.name, predictions[m.name].disparity[0].cpu(),
                      None if predictions[m.name].confidence is None
                      else predictions[m.name].confidence[0].cpu())
