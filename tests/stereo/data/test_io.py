@@ -75,6 +75,22 @@ def test_pfm_known_bytes_header_whitespace(tmp_path, header):
     np.testing.assert_array_equal(read_pfm(path).numpy(), [[[1.5, -2.5]]])
 
 
+@pytest.mark.parametrize("first", [0x0A, 0x0D, 0x20, 0x09], ids=["lf", "cr", "space", "tab"])
+@pytest.mark.parametrize(
+    "header",
+    [b"Pf\r2 1\r-1.0\r", b"Pf\n2 1\n-1.0\n", b"Pf\r\n2 1\r\n-1.0\r\n", b"Pf 2 1 -1.0 ",
+     b"Pf 2 1 -1.0\n", b"Pf \n2  1 \n-1.0 \n"],
+    ids=["cr", "lf", "crlf", "one-line-space", "one-line-lf", "trailing-spaces"],
+)
+def test_pfm_data_starting_with_a_whitespace_byte(tmp_path, header, first):
+    # "\r" then 0x0a was read as a "\r\n" line end, and "-1.0 " then 0x0a as " \n": the file
+    # was refused as truncated, though the format ends the header with one whitespace byte
+    payload = bytes([first]) + b"\x00\xc0\x3f" + struct.pack("<f", -2.5)
+    path = tmp_path / "white.pfm"
+    path.write_bytes(header + payload)
+    np.testing.assert_array_equal(read_pfm(path).numpy().ravel(), np.frombuffer(payload, "<f4"))
+
+
 def test_write_pfm_accepts_tensors_and_2d(tmp_path):
     data = torch.arange(12, dtype=torch.float64).reshape(3, 4)
     write_pfm(tmp_path / "t.pfm", data)

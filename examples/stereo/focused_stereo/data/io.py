@@ -7,9 +7,12 @@ file is malformed or truncated. Missing files raise :class:`FileNotFoundError` a
 * PFM (FlyingThings3D, Middlebury): ``Pf`` (1 channel) or ``PF`` (3 channels), then width and
   height, then a scale whose sign gives the byte order (negative = little-endian), then float32
   rows stored bottom-to-top. The header is parsed by whitespace-separated tokens, so writers that
-  put width and height on separate lines are read too. The header ends with the scale's line
-  end (spaces, then ``\n``, ``\r\n`` or ``\r``; without one, the single whitespace byte after
-  the scale), and the rest of the file must be exactly the data.
+  put width and height on separate lines are read too. The format ends the header with one
+  whitespace byte after the scale; the scale's line end may also be spaces, then ``\n``,
+  ``\r\n`` or ``\r``. Where the two differ (data whose first byte is whitespace), the one after
+  which the data fill the rest of the file exactly is taken; the one byte only if the longer
+  line end is not one the header's other lines end with (a ``\r\n`` header cut short by a byte
+  is refused, not read shifted). The rest of the file must be exactly the data.
   ``+inf`` (Middlebury's "unknown") is kept.
 * KITTI disparity PNG: uint16, disparity = value / 256, value 0 = no ground truth.
 * Images: any 8- or 16-bit PNG/JPEG, or float TIFF with values in [0, 1], that Pillow reads,
@@ -42,11 +45,11 @@ __all__ = [
 
 PathLike = str | os.PathLike
 
-# magic, width, height, scale (by tokens: some writers put width and height on two lines)
-_PFM_HEADER = re.compile(rb"\A(\S+)\s+(\S+)\s+(\S+)\s+(\S+)")
-# What ends the header: spaces, then one line end ("\r\n" from Windows writers counts as one);
-# without a line end, the one whitespace byte after the scale.
-_PFM_LINE_END = re.compile(rb"[ \t]*(?:\r\n|\n|\r)")
+# magic, width, height, scale with the whitespace between them (by tokens: some writers put
+# width and height on two lines)
+_PFM_HEADER = re.compile(rb"\A(\S+)(\s+)(\S+)(\s+)(\S+)(\s+)(\S+)")
+# The scale's line end as writers put it: spaces, then one line end ("\r\n" counts as one).
+_PFM_LINE_END = re.compile(rb"[ \t]*(\r\n|\n|\r)")
 _PFM_CHANNELS = {b"Pf": 1, b"PF": 3}
 _KITTI_SCALE = 256.0
 # Single-channel modes read directly, as convert("RGB") would cast them to uint8 (0.5 -> 0);
@@ -65,7 +68,7 @@ def read_pfm(path: PathLike) -> torch.Tensor:
     header = _PFM_HEADER.match(data)
     if header is None:
         raise ValueError(f"{path}: PFM header is incomplete (need magic, width, height, scale)")
-    magic, width_tok, height_tok, scale_tok = header.groups()
+    magic, width_tok, height_tok, scale_tok = header.group(1, 3, 5, 7)
     if magic not in _PFM_CHANNELS:
         raise ValueError(f"{path}: not a PFM file: magic {magic!r}, expected b'Pf' or b'PF'")
     if not (width_tok.isdigit() and height_tok.isdigit()):  # int() would take "+3" or "1_0"
@@ -83,18 +86,23 @@ def read_pfm(path: PathLike) -> torch.Tensor:
         raise ValueError(f"{path}: PFM scale must be finite and non-zero, got {scale}")
     channels = _PFM_CHANNELS[magic]
     size = 4 * width * height * channels
-    # The data start where the header ends, found from the header's bytes alone, and must fill
-    # the rest of the file exactly: a file cut short, or a header misread, is refused rather
-    # than read shifted by a byte or two.
+    # The data must fill the rest of the file exactly: a file cut short, or a header misread,
+    # is refused rather than read shifted by a byte or two. The format's one whitespace byte
+    # after the scale is where the data start when a line end would take data bytes with it
+    # (a "\r" then data starting with 0x0a), but not where the header's lines end with that
+    # line end: "\r\n" there, then a byte too few, is a cut file.
     line_end = _PFM_LINE_END.match(data, header.end())
-    offset = line_end.end() if line_end else header.end() + 1
+    starts = [line_end.end()] if line_end else []
+    if line_end is None or not any(line_end[1] in header[n] for n in (2, 4, 6)):
+        starts.append(header.end() + 1)
+    offset = next((start for start in starts if len(data) - start == size), starts[0])
     found = len(data) - offset
     if found < size:
         raise ValueError(
             f"{path}: PFM data truncated: {width}x{height}x{channels} float32 need {size} "
             f"bytes after the header, found {max(found, 0)}"
         )
-    if found > size or (line_end is None and not data[header.end() : offset].isspace()):
+    if found > size:
         raise ValueError(
             f"{path}: PFM data size does not match the header: {width}x{height}x{channels} "
             f"float32 need {size} bytes after the line end that ends the header, found {found}"
