@@ -10,6 +10,7 @@ from focused_stereo.data.datasets import (
     KITTI2015,
     FlyingThings3D,
     Middlebury2014,
+    MissingFilesError,
     PairFiles,
     StereoDataset,
     StereoSample,
@@ -87,7 +88,7 @@ def test_flyingthings_count_and_size_mismatch_name_files(trees, tmp_path):
     root = trees.flyingthings()
     orphan = root / "frames_cleanpass/TRAIN/A/0000/right/0007.png"
     orphan.unlink()
-    with pytest.raises(ValueError, match="left/0007.png"):
+    with pytest.raises(MissingFilesError, match="right/0007.png"):
         FlyingThings3D(root)
     shutil.copy(root / "frames_cleanpass/TRAIN/A/0000/right/0006.png", orphan)
     (root / "disparity/TRAIN/B/0001/left/0006.pfm").unlink()
@@ -97,6 +98,31 @@ def test_flyingthings_count_and_size_mismatch_name_files(trees, tmp_path):
     data = FlyingThings3D(root)
     with pytest.raises(ValueError, match=r"0006.pfm: 5x10"):
         data[2]
+
+
+@pytest.mark.parametrize(
+    ("dataset", "deleted"),
+    [
+        ("flyingthings", ["frames_cleanpass/TRAIN/A/0000/left/0007.png",
+                          "frames_cleanpass/TRAIN/A/0000/right/0007.png"]),
+        ("kitti", ["training/image_2/000001_10.png", "training/image_3/000001_10.png"]),
+        ("kitti", ["training/image_2/000001_10.png", "training/image_3/000001_10.png",
+                   "training/disp_occ_0/000001_10.png"]),  # obj_map names the sample
+        ("middlebury", ["trainingF/Motorcycle/im0.png", "trainingF/Motorcycle/im1.png"]),
+    ],
+)
+def test_a_sample_whose_images_were_deleted_is_refused_not_left_out(trees, dataset, deleted):
+    # both images gone, ground truth there: the sample was not listed, the set one pair short
+    root, cls = {"flyingthings": (trees.flyingthings, FlyingThings3D),
+                 "kitti": (trees.kitti, KITTI2015),
+                 "middlebury": (trees.middlebury, Middlebury2014)}[dataset]
+    root = root()
+    for name in deleted:
+        (root / name).unlink()
+    with pytest.raises(FileNotFoundError) as info:
+        cls(root)
+    assert isinstance(info.value, ValueError)  # as a single missing file always was
+    assert str(info.value).endswith(f"missing: {', '.join(str(root / n) for n in deleted)}")
 
 
 def test_bad_arguments(trees):
@@ -155,7 +181,8 @@ def test_a_middlebury_scene_without_im0_is_refused_not_left_out(trees, scenes):
     # it was found by im0.png alone: the scene vanished from the set (or was "not found")
     root = trees.middlebury()
     (root / "trainingF/Motorcycle/im0.png").unlink()
-    with pytest.raises(ValueError, match=r"Motorcycle is incomplete, missing: \S*Motorcycle/im0"):
+    with pytest.raises(MissingFilesError, match=r"1 files of the listed samples are missing: "
+                       r"\S*Motorcycle/im0.png$"):
         Middlebury2014(root, scenes=scenes)
 
 
@@ -223,7 +250,7 @@ def test_kitti_errors(trees, tmp_path):
     with pytest.raises(ValueError, match="000001_10.png"):
         KITTI2015(root)
     (root / "training/image_3/000000_10.png").unlink()
-    with pytest.raises(ValueError, match="image_2/000000_10.png"):
+    with pytest.raises(ValueError, match="image_3/000000_10.png"):
         KITTI2015(root)
 
 
@@ -359,6 +386,7 @@ def test_the_base_invalidates_whatever_a_reader_calls_valid(tmp_path):
 
     for side in "lr":
         Image.fromarray(np.zeros((1, 3, 3), np.uint8)).save(tmp_path / f"{side}.png")
+    (tmp_path / "d").touch()  # every file a sample names must be there
     sample = Negative(tmp_path)[0]
     assert sample.valid.flatten().tolist() == [False, True, False]
     assert sample.disparity.flatten().tolist() == [0, 1, 0]

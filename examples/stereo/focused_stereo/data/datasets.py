@@ -12,8 +12,11 @@ A dataset with a ``transform`` applies it with a :class:`torch.Generator` derive
 Call :meth:`StereoDataset.set_epoch` before each epoch (as with ``DistributedSampler``); with
 ``persistent_workers=True`` the workers keep the epoch they were started with.
 
-Adding a dataset is a subclass with a ``layout`` string (shown when files are missing), an
-``index()`` that lists :class:`PairFiles`, and, if needed, a ``read_disparity``.
+Adding a dataset is a subclass with a ``layout`` string (shown when folders are missing), an
+``index()`` that lists :class:`PairFiles`, and, if needed, a ``read_disparity``. A file that a
+listed sample names but that is not there raises :class:`MissingFilesError` naming it; list the
+samples from every folder they have files in (:meth:`StereoDataset.sample_keys`), so that one
+whose images were deleted is refused rather than left out.
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ __all__ = [
     "KITTI2015",
     "FlyingThings3D",
     "Middlebury2014",
+    "MissingFilesError",
     "PairFiles",
     "StereoDataset",
     "StereoSample",
@@ -53,6 +57,14 @@ def is_integer(value: object) -> bool:
     """Whether ``value`` is an integer (NumPy's included) and not a bool: the data's one test for
     counts, sizes and seeds, which ``int()`` would quietly truncate from a float."""
     return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+class MissingFilesError(FileNotFoundError, ValueError):
+    """Files of listed samples are not there (an incomplete download); the message names them.
+
+    A FileNotFoundError, as a missing folder is; also a ValueError, the type of every other
+    problem with the files found, which callers catch to report it with the dataset's name.
+    """
 
 
 class StereoSample(NamedTuple):
@@ -168,19 +180,47 @@ class StereoDataset(Dataset[StereoSample]):
         if absent:
             raise self.missing("; ".join(absent))
 
+    def missing_files(self, paths: Sequence[str]) -> MissingFilesError:
+        """A :class:`MissingFilesError` naming ``paths`` (the first ten), on one line as the
+        command line prints a file's error."""
+        more = f" and {len(paths) - 10} more" if len(paths) > 10 else ""
+        return MissingFilesError(
+            f"{type(self).__name__}: {len(paths)} files of the listed samples are missing: "
+            f"{', '.join(paths[:10])}{more}"
+        )
+
     def _discover(self) -> list[PairFiles]:
         if not self.root.is_dir():
             raise self.missing(f"root folder {self.root} does not exist")
         pairs = self.index()
         if not pairs:
             raise self.missing("no samples found")
+        # Here, not per dataset: no file that a sample names may fail only when it loads.
+        absent = [
+            str(path)
+            for pair in pairs
+            for path in (pair.left, pair.right, pair.disparity, *pair.extras.values())
+            if path is not None and not path.is_file()
+        ]
+        if absent:
+            raise self.missing_files(absent)
         return pairs
+
+    @staticmethod
+    def sample_keys(listings: Sequence[Sequence[Path]], key: Callable[[Path], str]) -> list[str]:
+        """The sorted keys of the files of all ``listings`` (one per folder of a sample's files:
+        left images, right images, ground truth...). A sample with any file is listed, so that
+        one whose other files are gone is refused by name, not left out; two files of one
+        listing with the same key raise ValueError (one would be dropped)."""
+        return sorted(set().union(*(_by_key(files, key) for files in listings)))
 
     @staticmethod
     def match_pairs(
         lefts: Sequence[Path], rights: Sequence[Path], key: Callable[[Path], str]
     ) -> list[tuple[Path, Path]]:
-        """Pair left and right files by ``key``; ValueError naming the files without a partner.
+        """Pair left and right files by ``key``; :class:`MissingFilesError` naming the files
+        without a partner. A dataset whose ground truth can name a sample that has neither
+        image lists its samples with :meth:`sample_keys` instead.
 
         Two files of one side with the same key raise ValueError too (one would be dropped).
         """
@@ -192,7 +232,7 @@ class StereoDataset(Dataset[StereoSample]):
         if unmatched:
             shown = "\n  ".join(unmatched[:10])
             more = f"\n  ... and {len(unmatched) - 10} more" if len(unmatched) > 10 else ""
-            raise ValueError(
+            raise MissingFilesError(
                 f"{len(lefts)} left vs {len(rights)} right images; without a partner:\n  "
                 f"{shown}{more}"
             )
@@ -280,8 +320,10 @@ class FlyingThings3D(StereoDataset):
         render_pass: ``"clean"`` or ``"final"``.
         transform, seed: see :class:`StereoDataset`.
 
-    Image and disparity sizes are checked when a sample loads (a few published files are
-    malformed); a mismatch raises ValueError naming the files.
+    A frame with any of its three files (left, right, left disparity) is a sample: one that
+    lacks another raises :class:`MissingFilesError` naming it. Image and disparity sizes are
+    checked when a sample loads (a few published files are malformed); a mismatch raises
+    ValueError naming the files.
     """
 
     stream = 2
@@ -313,25 +355,20 @@ disparity/
     def index(self) -> list[PairFiles]:
         split = self.split.upper()
         frames = self.root / f"frames_{self.render_pass}pass" / split
-        self.require_folders(frames, self.root / "disparity" / split)
-        lefts = sorted(frames.glob("*/*/left/*.png"))
-        rights = sorted(frames.glob("*/*/right/*.png"))
-
-        def key(path: Path) -> str:
-            letter, sequence, frame = path.parts[-4], path.parts[-3], path.stem
-            return f"{split}/{letter}/{sequence}/{frame}"
-
+        disparities = self.root / "disparity" / split
+        self.require_folders(frames, disparities)
+        listings = [
+            list(frames.glob("*/*/left/*.png")),
+            list(frames.glob("*/*/right/*.png")),
+            list(disparities.glob("*/*/left/*.pfm")),
+        ]
         pairs = []
-        no_gt = []
-        for left, right in self.match_pairs(lefts, rights, key):
-            disparity = (self.root / "disparity" / split).joinpath(
-                *left.parts[-4:-1], left.stem + ".pfm"
-            )
-            if not disparity.is_file():
-                no_gt.append(str(disparity))
-            pairs.append(PairFiles(key(left), left, right, disparity, {}))
-        if no_gt:
-            raise ValueError(f"{len(no_gt)} image pairs lack disparity files, e.g. {no_gt[:5]}")
+        for key in self.sample_keys(listings, lambda p: f"{p.parts[-4]}/{p.parts[-3]}/{p.stem}"):
+            letter, sequence, frame = key.split("/")
+            images = frames / letter / sequence
+            disparity = disparities / letter / sequence / "left" / f"{frame}.pfm"
+            pairs.append(PairFiles(f"{split}/{key}", images / "left" / f"{frame}.png",
+                                   images / "right" / f"{frame}.png", disparity, {}))
         return pairs
 
 
@@ -409,18 +446,19 @@ trainingF/ trainingH/ trainingQ/      (or, for resolution "F", the scene folders
                 raise self.missing(f"scenes {absent} not found under {base}")
             folders = [found[s] for s in self.scenes]
         pairs = []
+        absent = []
         for folder in folders:
             left, right = folder / "im0.png", folder / "im1.png"
             ground_truth = [
                 folder / n for n in ("disp0.pfm", "disp0GT.pfm") if (folder / n).is_file()
             ]
-            calib = folder / "calib.txt"
-            absent = [str(p) for p in (left, right, calib) if not p.is_file()]
+            absent += [str(p) for p in (left, right, folder / "calib.txt") if not p.is_file()]
             if not ground_truth:
                 absent.append(f"{folder / 'disp0.pfm'} (or disp0GT.pfm)")
-            if absent:
-                raise ValueError(f"scene {folder} is incomplete, missing: {', '.join(absent)}")
-            pairs.append(PairFiles(folder.name, left, right, ground_truth[0], {}))
+            else:
+                pairs.append(PairFiles(folder.name, left, right, ground_truth[0], {}))
+        if absent:  # calib.txt and the choice of ground truth are not in PairFiles
+            raise self.missing_files(absent)
         return pairs
 
     def calibration(self, index: int) -> MiddleburyCalibration:
@@ -454,7 +492,9 @@ class KITTI2015(StereoDataset):
         transform, seed: see :class:`StereoDataset`.
 
     When ``training/obj_map`` exists, ``meta["obj_map"]`` is its ``[1, H, W]`` int64 map
-    (0 = background, > 0 = foreground object) for the D1-bg / D1-fg split.
+    (0 = background, > 0 = foreground object) for the D1-bg / D1-fg split. A ``*_10.png`` in
+    any of these folders is a sample: one that lacks another of its files raises
+    :class:`MissingFilesError` naming it.
     """
 
     stream = 4
@@ -488,20 +528,21 @@ testing/
         obj_map = base / "obj_map"
         has_gt = self.split == "training"
         images = (base / "image_2", base / "image_3")
-        self.require_folders(*images, *([ground_truth] if has_gt else []))
-        lefts, rights = (sorted(folder.glob("*_10.png")) for folder in images)
-        if not lefts and not rights:
+        folders = [*images, *([ground_truth] if has_gt else [])]
+        self.require_folders(*folders)
+        if has_gt and obj_map.is_dir():
+            folders.append(obj_map)
+        names = self.sample_keys([list(f.glob("*_10.png")) for f in folders], lambda p: p.name)
+        if not names:
             raise self.missing(f"no *_10.png images in {images[0]} and {images[1]}")
-        pairs = []
-        missing = []
-        for left, right in self.match_pairs(lefts, rights, key=lambda p: p.name):
-            disparity = ground_truth / left.name if has_gt else None
-            extras = {"obj_map": obj_map / left.name} if has_gt and obj_map.is_dir() else {}
-            missing += [str(p) for p in [disparity, *extras.values()] if p and not p.is_file()]
-            pairs.append(PairFiles(left.stem, left, right, disparity, extras))
-        if missing:
-            raise ValueError(f"{len(missing)} ground-truth files are missing, e.g. {missing[:5]}")
-        return pairs
+        return [
+            PairFiles(
+                Path(name).stem, images[0] / name, images[1] / name,
+                ground_truth / name if has_gt else None,
+                {"obj_map": obj_map / name} if obj_map in folders else {},
+            )
+            for name in names
+        ]
 
     def read_disparity(self, path: Path) -> tuple[torch.Tensor, torch.Tensor]:
         return read_kitti_disparity(path)
