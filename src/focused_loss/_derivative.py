@@ -22,5 +22,9 @@ def elementwise_derivative(fn: Callable[[Tensor], Tensor], x: Tensor) -> Tensor:
         return torch.func.jvp(fn, (x,), (torch.ones_like(x),))[1]
     with torch.enable_grad():
         x.requires_grad_(True)
-        (grad,) = torch.autograd.grad(fn(x).sum(), x)
+        value = fn(x)
+        if not value.requires_grad:  # no graph to x: a flat prior, a constant map
+            return torch.zeros_like(x)
+        # materialize_grads: a value with a graph that bypasses x has a zero derivative too.
+        (grad,) = torch.autograd.grad(value.sum(), x, materialize_grads=True)
     return grad

@@ -13,8 +13,10 @@ from focused_loss import (
     ExponentialVariance,
     LinearVariance,
     PowerPrior,
+    Prior,
     UniformPrior,
     VarianceMap,
+    optimal_confidence,
 )
 
 
@@ -132,6 +134,43 @@ def test_a_map_with_its_own_loss_terms_matches_the_formula_of_record(from_logits
                            confidence_input, from_logits, True, variance=_OwnTerms())
     for a, b in zip(fused, of_record, strict=True):
         torch.testing.assert_close(a, b)
+
+
+class _FlatPrior(Prior):
+    """A user's uniform prior: a value with no graph to the confidence."""
+
+    log_normalizer = 0.0
+
+    def neg_log_prob(self, confidence, *, logits=None):
+        return torch.zeros_like(confidence)
+
+
+class _ConstantMap(VarianceMap):
+    b_min = b_max = 2.0
+
+    def __call__(self, confidence):
+        return torch.full_like(confidence, 2.0)
+
+
+@pytest.mark.parametrize("from_logits", [True, False])
+@pytest.mark.parametrize("loss_fn", [FF.focused_l1_loss, FF.focused_l2_loss])
+def test_a_prior_or_map_that_ignores_the_confidence_has_a_zero_derivative(from_logits, loss_fn):
+    # The generic derivative raised autograd's "element 0 of tensors does not require grad".
+    logits = torch.tensor([-3.0, 0.0, 2.0, 20.0], dtype=torch.float64)
+    confidence_input = (logits if from_logits else torch.sigmoid(logits)).requires_grad_(True)
+    pred = torch.zeros(4, dtype=torch.float64, requires_grad=True)
+    target = torch.tensor([0.5, 1.0, 2.0, 8.0], dtype=torch.float64)
+    for parts in ({"prior": _FlatPrior()}, {"variance": _ConstantMap(), "prior": _FlatPrior()}):
+        fused = _gradients(loss_fn, pred, target, confidence_input, from_logits, False,
+                           **parts)
+        of_record = _gradients(loss_fn, pred, target, confidence_input, from_logits, True,
+                               **parts)
+        for a, b in zip(fused, of_record, strict=True):
+            torch.testing.assert_close(a, b)
+    # Only the ridge depends on the confidence: its optimum is c = 1/2 for every error.
+    torch.testing.assert_close(
+        optimal_confidence(target, variance=_ConstantMap(), prior=_FlatPrior()),
+        torch.full((4,), 0.5, dtype=torch.float64))
 
 
 @pytest.mark.parametrize("variance", [LinearVariance(k=4.0, a=5.0), ExponentialVariance()],
