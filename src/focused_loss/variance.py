@@ -38,9 +38,11 @@ __all__ = [
 class VarianceMap(ABC):
     """Interface of a variance map :math:`c \\mapsto b(c)`, applied elementwise.
 
-    The built-in maps compute :meth:`grad_log_b` and :meth:`loss_terms` in closed form for their
-    own :math:`b(c)` only: in a subclass they fall back to the generic versions here (autograd
-    of :meth:`log_b`), so a subclass that changes the map gets matching gradients.
+    The built-in maps compute :meth:`grad_log_b` and :meth:`loss_terms` (and
+    :class:`ExponentialVariance` its :meth:`log_b`) in closed form for their own :math:`b(c)`
+    only: in a subclass they fall back to the generic versions here (autograd of :meth:`log_b`,
+    itself the log of a subclass's own :meth:`__call__`), so a subclass that changes the map gets
+    matching values and gradients.
 
     From logits the losses also have :math:`1 - c` without cancellation, ``sigmoid(-logits)``
     (``1 - sigmoid(logits)`` carries the rounding error of :math:`c`, which near :math:`c = 1` is
@@ -224,11 +226,20 @@ class ExponentialVariance(VarianceMap):
     def b_max(self) -> float:
         return self._b_max
 
-    def log_b(self, confidence: Tensor) -> Tensor:
+    def _closed_log_b(self, confidence: Tensor) -> Tensor:
         return torch.add(self._log_b_max, confidence, alpha=self._slope)
 
+    def log_b(self, confidence: Tensor) -> Tensor:
+        # The closed form is of this class's own b(c): a subclass's __call__ is its map.
+        if type(self).__call__ is not ExponentialVariance.__call__:
+            return super().log_b(confidence)
+        return self._closed_log_b(confidence)
+
     def __call__(self, confidence: Tensor) -> Tensor:
-        return torch.exp(self.log_b(confidence))
+        # exp of a subclass's own log_b, if it has one; else of the closed form, not of log_b,
+        # which would come back here through a subclass's __call__ that calls this one.
+        own = type(self).log_b is not ExponentialVariance.log_b
+        return torch.exp(self.log_b(confidence) if own else self._closed_log_b(confidence))
 
     def grad_log_b(self, confidence: Tensor) -> Tensor:
         if type(self) is not ExponentialVariance:

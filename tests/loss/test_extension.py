@@ -49,6 +49,18 @@ class _ShiftedExponential(ExponentialVariance):
         return super().log_b(confidence) + 0.25 * confidence.square()
 
 
+class _LinearExponential(ExponentialVariance):
+    """Changes the map through __call__, as a VarianceMap is written: b_max - (b_max - b_min) c."""
+
+    def __call__(self, confidence):
+        return self.b_max - (self.b_max - self.b_min) * confidence
+
+
+class _DoubledExponential(ExponentialVariance):
+    def __call__(self, confidence):
+        return 2.0 * super().__call__(confidence)
+
+
 def _gradients(loss_fn, pred, target, confidence_input, from_logits, create_graph, **kwargs):
     key = "logits" if from_logits else "confidence"
     loss = loss_fn(pred, target, **{key: confidence_input}, reduction="sum", **kwargs)
@@ -61,6 +73,8 @@ CASES = [
     {"prior": _SquaredBeta(2.0, 3.0)},
     {"variance": _QuadraticLinear(k=2.0, a=3.0)},
     {"variance": _ShiftedExponential(b_min=1.0, b_max=4.0)},
+    {"variance": _LinearExponential(b_min=1.0, b_max=4.0)},
+    {"variance": _DoubledExponential(b_min=1.0, b_max=4.0)},
 ]
 
 
@@ -78,6 +92,24 @@ def test_a_subclass_that_changes_the_value_gets_its_own_gradients(parts, from_lo
     of_record = _gradients(loss_fn, pred, target, confidence_input, from_logits, True, **parts)
     for a, b in zip(fused, of_record, strict=True):
         torch.testing.assert_close(a, b)
+
+
+@pytest.mark.parametrize("from_logits", [True, False])
+def test_an_exponential_maps_subclass_that_changes_call_gets_its_own_value(from_logits):
+    # The fused loss took log b, and 1 / b from it, from the parent's closed form: the value
+    # and the first-order gradient were the exponential map's.
+    logits = torch.tensor([-3.0, 0.0, 2.0], dtype=torch.float64)
+    confidence_input = logits if from_logits else torch.sigmoid(logits)
+    b = 4.0 - 3.0 * torch.sigmoid(logits)
+    for variance, expected in ((_LinearExponential(b_min=1.0, b_max=4.0), b),
+                               (_DoubledExponential(b_min=1.0, b_max=4.0),
+                                2.0 * 4.0 * 0.25 ** torch.sigmoid(logits))):
+        key = "logits" if from_logits else "confidence"
+        loss = FF.focused_l1_loss(torch.zeros(3, dtype=torch.float64),
+                                  torch.full((3,), 2.0, dtype=torch.float64),
+                                  **{key: confidence_input}, variance=variance, prior="uniform",
+                                  reduction="none", logit_penalty=0.0)
+        torch.testing.assert_close(loss, 2.0 / expected + expected.log())
 
 
 @pytest.mark.parametrize("penalty", [0.0, FF.DEFAULT_LOGIT_PENALTY])
