@@ -63,7 +63,10 @@ class Registry(Generic[T]):
         if isinstance(spec, self._base):
             return spec
         prefix = "" if owner is None else f"{owner}: "
+        if isinstance(spec, type) and issubclass(spec, self._base):  # the class, not an object
+            got = f"the class {spec.__name__} itself; pass an instance, {spec.__name__}(...)"
+        else:
+            got = type(spec).__name__
         raise TypeError(
-            f"{prefix}expected a {self._kind} name or a {self._base.__name__} instance, "
-            f"got {type(spec).__name__}"
+            f"{prefix}expected a {self._kind} name or a {self._base.__name__} instance, got {got}"
         )

@@ -718,6 +718,12 @@ def test_registry_errors_name_the_caller(owner, call):
         call(prior=1.0)
     with pytest.raises(TypeError, match=f"^{owner}: expected a variance map name or a Varian"):
         call(variance=3)
+    # The class itself, not an instance: was "got ABCMeta".
+    with pytest.raises(TypeError, match=r"got the class PowerPrior itself; pass an instance, "
+                       r"PowerPrior\(\.\.\.\)$"):
+        call(prior=PowerPrior)
+    with pytest.raises(TypeError, match="got the class ExponentialVariance itself"):
+        call(variance=ExponentialVariance)
 
 
 def test_no_grad_mode_skips_gradient_work():
