@@ -39,7 +39,9 @@ Implementation notes, shared by every loss here:
   buffers that stay in cache; on other devices, and under :func:`torch.compile` (which traces it
   once, as one graph), in one piece. The paper's configuration (``LinearVariance`` with
   ``PowerPrior`` or ``UniformPrior``, from logits) has a hand-fused closed form. Under
-  ``torch.no_grad()`` no gradient work is done.
+  ``torch.no_grad()`` no gradient work is done, but for the derivative that a variance map's
+  ``loss_terms`` returns with its values (a multiplication for the built-in maps, an autograd
+  pass of ``log_b`` for the generic default).
 * Under :func:`torch.compile` the function runs inside selective activation checkpointing
   (``torch.utils.checkpoint.create_selective_checkpoint_contexts``) with a policy that saves
   everything: nothing is recomputed, and it stops the partitioner from moving the gradient math
