@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Generic, TypeVar
 
 T = TypeVar("T")
@@ -14,12 +14,14 @@ class Registry(Generic[T]):
     Args:
         kind: what the registry holds (``"prior"``, ``"variance map"``), used in error messages.
         base: the class every registered or passed-in object must be an instance of.
+        builtins: the library's own names and factories, which :meth:`unregister` keeps.
     """
 
-    def __init__(self, kind: str, base: type[T]) -> None:
+    def __init__(self, kind: str, base: type[T], builtins: Mapping[str, Callable[[], T]]) -> None:
         self._kind = kind
         self._base = base
-        self._factories: dict[str, Callable[[], T]] = {}
+        self._builtins = frozenset(builtins)
+        self._factories: dict[str, Callable[[], T]] = dict(builtins)
 
     def register(self, name: str, factory: Callable[[], T]) -> None:
         """Register ``factory`` (called with no arguments) under ``name``."""
@@ -31,6 +33,15 @@ class Registry(Generic[T]):
         if name in self._factories:
             raise ValueError(f"{self._kind} {name!r} is already registered")
         self._factories[name] = factory
+
+    def unregister(self, name: str) -> None:
+        """Remove a name that :meth:`register` added (the library's own names stay)."""
+        if name in self._builtins:
+            raise ValueError(f"{self._kind} {name!r} is built in and cannot be unregistered")
+        if name not in self._factories:
+            raise ValueError(f"{self._kind} {name!r} is not registered; registered: "
+                             f"{', '.join(self.available())}")
+        del self._factories[name]
 
     def available(self) -> list[str]:
         """Sorted names that :meth:`get` accepts."""

@@ -37,6 +37,7 @@ __all__ = [
     "available",
     "get",
     "register",
+    "unregister",
     "resolve",
 ]
 
@@ -258,10 +259,12 @@ def _neg_log_sigmoid(logits: Tensor, confidence: Tensor, complement: Tensor) -> 
     return torch.maximum(confidence, complement).log_().sub_(logits.neg().clamp_min_(0.0)).neg_()
 
 
-_REGISTRY: Registry[Prior] = Registry("prior", Prior)  # type: ignore[type-abstract]
-_REGISTRY.register("power", PowerPrior)
-_REGISTRY.register("uniform", UniformPrior)
-_REGISTRY.register("beta", BetaPrior)
+_BUILTINS: dict[str, Callable[[], Prior]] = {
+    "power": PowerPrior,
+    "uniform": UniformPrior,
+    "beta": BetaPrior,
+}
+_REGISTRY: Registry[Prior] = Registry("prior", Prior, _BUILTINS)  # type: ignore[type-abstract]
 
 
 def available() -> list[str]:
@@ -286,13 +289,23 @@ def register(name: str, factory: Callable[[], Prior]) -> None:
 
     ``factory`` is called with no arguments at every lookup: a class with defaults, or a
     ``lambda`` that fixes parameters. Names are global to the process, and registering one twice
-    is refused. :doc:`/extending` has an example.
+    is refused (:func:`unregister` first to replace one). :doc:`/extending` has an example.
 
     Raises:
         TypeError: ``name`` is not a non-empty str, or ``factory`` is not callable.
         ValueError: ``name`` is already registered.
     """
     _REGISTRY.register(name, factory)
+
+
+def unregister(name: str) -> None:
+    """Remove a name that :func:`register` added, e.g. to register it again with other
+    parameters (a notebook cell run twice).
+
+    Raises:
+        ValueError: ``name`` is built in (``power``, ``uniform``, ``beta``) or not registered.
+    """
+    _REGISTRY.unregister(name)
 
 
 def resolve(spec: str | Prior, *, owner: str | None = None) -> Prior:

@@ -31,6 +31,7 @@ __all__ = [
     "available",
     "get",
     "register",
+    "unregister",
     "resolve",
 ]
 
@@ -264,9 +265,11 @@ def _float32(value: float) -> float:
     return float(struct.unpack("f", struct.pack("f", value))[0])
 
 
-_REGISTRY: Registry[VarianceMap] = Registry("variance map", VarianceMap)  # type: ignore[type-abstract]
-_REGISTRY.register("linear", LinearVariance)
-_REGISTRY.register("exponential", ExponentialVariance)
+_BUILTINS: dict[str, Callable[[], VarianceMap]] = {
+    "linear": LinearVariance,
+    "exponential": ExponentialVariance,
+}
+_REGISTRY: Registry[VarianceMap] = Registry("variance map", VarianceMap, _BUILTINS)  # type: ignore[type-abstract]
 
 
 def available() -> list[str]:
@@ -290,6 +293,12 @@ def register(name: str, factory: Callable[[], VarianceMap]) -> None:
     as a string; as :func:`focused_loss.priors.register` does for priors (the same rules and
     errors)."""
     _REGISTRY.register(name, factory)
+
+
+def unregister(name: str) -> None:
+    """Remove a name that :func:`register` added; as :func:`focused_loss.priors.unregister` does
+    (the built-in ``linear`` and ``exponential`` stay)."""
+    _REGISTRY.unregister(name)
 
 
 def resolve(spec: str | VarianceMap, *, owner: str | None = None) -> VarianceMap:

@@ -239,7 +239,8 @@ def registered():
     yield lambda module, name, factory: (module.register(name, factory),
                                          added.append((module, name)))
     for module, name in added:
-        module._REGISTRY._factories.pop(name)
+        if name in module.available():
+            module.unregister(name)
 
 
 def test_a_registered_prior_and_map_are_found_by_name(registered):
@@ -256,6 +257,27 @@ def test_a_registered_prior_and_map_are_found_by_name(registered):
     torch.testing.assert_close(
         optimal_confidence(target, variance="narrow", prior="doubled"),
         optimal_confidence(target, variance=LinearVariance(k=1.0, a=2.0), prior=_DoubledPower()))
+
+
+@pytest.mark.parametrize("module_name, builtin", [("priors", "power"), ("variance", "linear")])
+def test_a_registered_name_can_be_unregistered_and_registered_again(
+    registered, module_name, builtin
+):
+    import focused_loss
+
+    module = getattr(focused_loss, module_name)
+    first, second = (PowerPrior(gamma=2.0), PowerPrior(gamma=3.0)) if module_name == "priors" \
+        else (LinearVariance(k=1.0, a=2.0), LinearVariance(k=2.0, a=3.0))
+    registered(module, "mine", lambda: first)
+    module.unregister("mine")  # a notebook cell run again with other parameters
+    assert "mine" not in module.available()
+    registered(module, "mine", lambda: second)
+    assert module.get("mine") is second
+    with pytest.raises(ValueError, match=f"'{builtin}' is built in and cannot be unregistered"):
+        module.unregister(builtin)
+    assert builtin in module.available()
+    with pytest.raises(ValueError, match="'other' is not registered; registered: .*mine"):
+        module.unregister("other")
 
 
 def test_registering_refuses_what_a_lookup_could_not_use(registered):
