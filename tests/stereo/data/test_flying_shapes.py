@@ -60,11 +60,27 @@ def test_deterministic_in_seed_split_index():
         assert torch.equal(x.disparity, y.disparity)
         assert all(torch.equal(x.meta[k], y.meta[k]) for k in ("occluded", "textureless"))
     test = FlyingShapes("test", length=4, size=SIZE, max_disparity=16, seed=3)
+    val = FlyingShapes("val", length=4, size=SIZE, max_disparity=16, seed=3)
     other = FlyingShapes("train", length=4, size=SIZE, max_disparity=16, seed=4)
     for i in range(4):
         assert not torch.equal(a[i].disparity, test[i].disparity)
+        assert not torch.equal(val[i].disparity, a[i].disparity)
+        assert not torch.equal(val[i].disparity, test[i].disparity)
         assert not torch.equal(a[i].disparity, other[i].disparity)
     assert not torch.equal(a[0].left, a[1].left)
+    assert val[0].meta["name"] == "val/000000"
+
+
+def test_train_and_test_scenes_keep_their_seed_streams():
+    # Pinned: a split added later (val) must not move the scenes that runs trained and tested on.
+    for split, (a, b, c), layers in (
+        ("train", (4.32136326266288, -0.024173637336226662, -0.028044457837057897), 6),
+        ("test", (1.761161545125733, 0.009935094212212323, 0.051323007707098176), 5),
+    ):
+        scene = FlyingShapes(split, length=1, size=SIZE, max_disparity=16, seed=3).scene(0)
+        plane = scene.layers[0].plane
+        assert (plane.a, plane.b, plane.c) == pytest.approx((a, b, c), rel=1e-9)
+        assert len(scene.layers) == layers
 
 
 def test_transform_varies_with_epoch_not_scene():
@@ -255,7 +271,7 @@ def test_difficulty_knobs_and_errors():
     column_steps = sample.disparity[0, :, 1:] - sample.disparity[0, :, :-1]
     assert column_steps.std() < 1e-3  # a single plane: constant gradient, no objects
     for bad in (
-        {"split": "val"},
+        {"split": "validation"},
         {"length": -1},
         {"length": 2.7},  # was truncated to 2
         {"size": (1, 5)},

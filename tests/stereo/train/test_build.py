@@ -16,7 +16,7 @@ from focused_stereo.training.build import (
     trained_pairs,
     uses_confidence,
 )
-from focused_stereo.training.config import load_config
+from focused_stereo.training.config import load_config, updated_config
 
 from focused_loss import FocusedL1, FocusedL2, MaskedL1, MultiScaleLoss
 
@@ -118,9 +118,9 @@ def test_real_datasets_need_a_root_with_their_layout(tiny_config, tmp_path, name
 
 def test_bad_split_is_a_one_line_dataset_error(tiny_config):
     with pytest.raises(
-        DatasetError, match="dataset 'flying-shapes' \\(split 'val'\\): split must"
+        DatasetError, match="dataset 'flying-shapes' \\(split 'valid'\\): split must"
     ) as info:
-        build_dataset(tiny_config("data.train_split=val"), "train")
+        build_dataset(tiny_config("data.train_split=valid"), "train")
     assert "\n" not in str(info.value)
 
 
@@ -130,15 +130,33 @@ def test_one_registry_serves_training_and_test_sets(tmp_path):
     assert set(available_test_sets()) - set(available_datasets()) == {"middlebury2014"}
     cfg = load_config("cpu-small", overrides=["data.size=[32, 64]", "data.val_length=3"])
     test_set = build_test_set("flying-shapes", None, cfg)
-    val_set = build_dataset(cfg, "val")  # the same scenes as the test split (val_split: test)
     assert len(test_set) == 3
-    assert torch.equal(test_set[0].disparity, val_set[0].disparity)
+    assert torch.equal(test_set[0].disparity,
+                       build_dataset(updated_config(cfg, data={"val_split": "test"}),
+                                     "val")[0].disparity)
     with pytest.raises(ConfigError, match="unknown data.dataset 'middlebury2014'"):
         build_dataset(load_config("cpu-small", overrides=["data.dataset=middlebury2014"]), "train")
     with pytest.raises(DatasetError, match="needs its folder"):
         build_test_set("kitti2015", None, cfg)
     with pytest.raises(DatasetError, match="is not a folder"):
         build_test_set("kitti2015", tmp_path / "missing", cfg)
+
+
+def test_flying_shapes_validates_on_scenes_it_neither_trains_nor_tests_on(tiny_config,
+                                                                          tmp_path):
+    # What training monitors must not be the test that evaluate reports afterwards.
+    cfg = tiny_config("data.val_length=3")
+    val_set, test_set = build_dataset(cfg, "val"), build_test_set("flying-shapes", None, cfg)
+    train_set = build_dataset(cfg, "train")
+    assert [val_set[i].meta["name"] for i in range(3)] == ["val/000000", "val/000001",
+                                                           "val/000002"]
+    for i in range(3):
+        assert not torch.equal(val_set[i].disparity, test_set[i].disparity)
+        assert not torch.equal(val_set[i].disparity, train_set[i].disparity)
+    # FlyingThings3D has no validation split: it still validates on its test pairs.
+    ft3d = tiny_config("data.dataset=flyingthings3d", f"data.root={tmp_path}")
+    with pytest.raises(FileNotFoundError, match="frames_cleanpass/TEST does not exist"):
+        build_dataset(ft3d, "val")
 
 
 def test_a_kitti_test_set_leaves_out_the_pairs_a_checkpoint_trained_on(tiny_config, tmp_path,

@@ -240,6 +240,17 @@ def test_a_resume_may_change_the_validation_samples_and_validates_again(straight
     assert read_checkpoint(again.checkpoint)["metrics"] == again.metrics
 
 
+def test_the_validation_split_changes_what_is_monitored_not_the_weights(straight_run,
+                                                                       tiny_config, tmp_path):
+    cfg, result = straight_run  # FlyingShapes' "val" scenes, validated at the end
+    on_test = tiny_config("data.length=6", "train.keep_checkpoints=5", "data.val_split=test",
+                          "train.val_every=1")
+    again = train(on_test, tmp_path, progress=False)
+    assert _val_steps(tmp_path) == [1, 2, 3, 4]
+    assert_same_state(again.checkpoint, result.checkpoint)
+    assert again.metrics != result.metrics
+
+
 def test_validation_metrics_are_pooled_over_the_pixels_of_all_images(tiny_config, sparse_kitti,
                                                                      tmp_path):
     sparse_kitti(tmp_path / "kitti", count=4)

@@ -7,7 +7,7 @@
 data:
   dataset: flying-shapes
   train_split: train
-  val_split: test
+  val_split: null           # the dataset's own: FlyingShapes' "val" scenes, not the test's
   size: [64, 128]
   length: 16384
   val_length: 32

@@ -59,7 +59,8 @@ __all__ = [
     "visible_surface",
 ]
 
-_SPLITS = MappingProxyType({"train": 0, "test": 1})
+# One seed stream per split; "val" was added after the others, so their scenes keep their seeds.
+_SPLITS = MappingProxyType({"train": 0, "test": 1, "val": 2})
 _LEVELS = MappingProxyType({"easy": 0.0, "medium": 0.5, "hard": 1.0})
 _TEXTURELESS_WINDOW = 7
 _TEXTURELESS_STD = 0.01
@@ -649,7 +650,8 @@ class FlyingShapes(StereoDataset):
     """Procedural stereo pairs with exact disparity and masks of the hard regions.
 
     Args:
-        split: ``"train"`` or ``"test"``; the two draw from disjoint seed streams.
+        split: ``"train"``, ``"val"`` or ``"test"``; each draws from its own seed stream, so
+            their scenes are disjoint and validating on ``"val"`` leaves the test scenes unseen.
         length: number of samples.
         size: ``(height, width)`` of the pairs.
         max_disparity: upper bound of every disparity (px); all disparities are positive.
@@ -679,7 +681,8 @@ class FlyingShapes(StereoDataset):
         transform: Transform | None = None,
     ) -> None:
         if split not in _SPLITS:
-            raise ValueError(f"split must be 'train' or 'test', got {split!r}")
+            names = ", ".join(map(repr, _SPLITS))
+            raise ValueError(f"split must be one of {names}, got {split!r}")
         # int() would quietly truncate a fractional length or size
         if not is_integer(length) or length < 0:
             raise ValueError(f"length must be an int >= 0, got {length!r}")

@@ -215,6 +215,7 @@ class DatasetEntry(NamedTuple):
     Attributes:
         make: builds it (see ``DatasetFactory``).
         test_split: the split :func:`build_test_set` reads.
+        val_split: the split validation reads when ``data.val_split`` is null.
         needs_root: read from files under a root folder (FlyingShapes renders its scenes).
         trains: False for a dataset that is only tested on.
         test_settings: the config values its test set is built from, by ``section.key``.
@@ -222,6 +223,7 @@ class DatasetEntry(NamedTuple):
 
     make: DatasetFactory
     test_split: str
+    val_split: str = "test"
     needs_root: bool = True
     trains: bool = True
     test_settings: Callable[[TrainConfig], dict[str, object]] = lambda cfg: {}
@@ -237,8 +239,10 @@ def _root(data: DataConfig) -> Path:
 
 # The one registry of datasets. A test set is the test split of the same entry: FlyingShapes
 # renders the held-out scenes of the config's data section (size, disparity range, difficulty,
-# seed); KITTI 2015 has no public test ground truth, so its labelled "training" pairs are tested,
-# less those a run trained on (build_test_set); Middlebury 2014 is only tested on.
+# seed) and validates on scenes of a split of their own, so that what training monitors is not
+# the test (FlyingThings3D has no such split: it validates on its test pairs); KITTI 2015 has no
+# public test ground truth, so its labelled "training" pairs are tested, less those a run trained
+# on (build_test_set); Middlebury 2014 is only tested on.
 _DATASETS: dict[str, DatasetEntry] = {
     "flying-shapes": DatasetEntry(
         lambda data, root, split, transform, seed, validation: FlyingShapes(
@@ -251,6 +255,7 @@ _DATASETS: dict[str, DatasetEntry] = {
             transform=transform,
         ),
         test_split="test",
+        val_split="val",
         needs_root=False,
         test_settings=lambda cfg: {
             "data.size": cfg.data.size, "data.val_length": cfg.data.val_length,
@@ -398,9 +403,11 @@ def build_dataset(cfg: TrainConfig, role: str) -> Dataset[StereoSample]:
 
     Training samples get the random crop and photometric augmentation of the config, drawn from
     a generator of ``(train.seed, index, epoch)``; validation samples are resized to
-    ``data.val_resize`` when set. With ``data.holdout > 0`` both come from ``data.train_split``:
-    the last ``holdout`` samples validate, the others train. ``data.val_limit`` keeps the first
-    samples of the validation set.
+    ``data.val_resize`` when set. Validation reads ``data.val_split``, by default the dataset's
+    validation split (FlyingShapes ``"val"``, FlyingThings3D ``"test"``). With
+    ``data.holdout > 0`` both come from ``data.train_split``: the last ``holdout`` samples
+    validate, the others train. ``data.val_limit`` keeps the first samples of the validation
+    set.
 
     Raises:
         ConfigError: unknown dataset name or role.
@@ -428,7 +435,10 @@ def build_dataset(cfg: TrainConfig, role: str) -> Dataset[StereoSample]:
         return _EpochSubset(dataset, range(len(dataset)), label)
     if role == "val":
         transform = _transform([T.Resize(data.val_resize)] if data.val_resize else [])
-        split = data.train_split if data.holdout else data.val_split
+        if data.holdout:
+            split = data.train_split
+        else:
+            split = entry.val_split if data.val_split is None else data.val_split
         dataset = _make(entry.make, data, root, split, transform, cfg.train.seed,
                         not data.holdout)
         if data.holdout:

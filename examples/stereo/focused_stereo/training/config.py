@@ -87,7 +87,9 @@ class DataConfig:
         dataset: registered dataset name (``focused_stereo.training.build.available_datasets()``).
         root: dataset folder (unused by ``flying-shapes``, which renders its scenes).
         train_split: split the training samples come from.
-        val_split: split of the held-out validation samples.
+        val_split: split of the held-out validation samples; ``None``: the dataset's own,
+            ``"val"`` for ``flying-shapes`` (scenes that neither training nor ``evaluate``, which
+            tests on ``"test"``, sees), ``"test"`` for ``flyingthings3d``.
         holdout: when > 0, the last ``holdout`` samples of ``train_split`` are the validation set
             (and are not trained on) instead of ``val_split``: for datasets without a labelled
             test split, such as KITTI 2015.
@@ -100,7 +102,7 @@ class DataConfig:
         render_pass: FlyingThings3D render pass, ``"clean"`` or ``"final"``.
         size: FlyingShapes image size ``[height, width]``.
         length: number of FlyingShapes training scenes.
-        val_length: number of FlyingShapes validation scenes.
+        val_length: number of FlyingShapes validation scenes, and of its test scenes.
         max_disparity: largest FlyingShapes disparity in pixels.
         difficulty: FlyingShapes scene difficulty: a preset name (``"easy"``, ``"medium"``...,
             see ``focused_stereo.data.flying_shapes.available_difficulties()``) or a level in
@@ -110,7 +112,7 @@ class DataConfig:
     dataset: str = "flying-shapes"
     root: str | None = None
     train_split: str = "train"
-    val_split: str = "test"
+    val_split: str | None = None
     holdout: int = 0
     val_limit: int | None = None
     crop: tuple[int, int] | None = None

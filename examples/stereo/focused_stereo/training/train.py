@@ -75,7 +75,7 @@ logger = logging.getLogger(__name__)
 # Sections that fix what a step computes: resuming with other values would not continue the run.
 _RESUME_SECTIONS = ("data", "model", "loss", "optim")
 # Keys that choose only the validation samples: the weights do not depend on them, so a resume
-# may change them (e.g. more test scenes), and the run then validates again at its end.
+# may change them (e.g. more validation scenes), and the run then validates again at its end.
 _VALIDATION_KEYS = ("data.val_split", "data.val_limit", "data.val_length", "data.val_resize")
 
 
