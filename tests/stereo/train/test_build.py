@@ -159,6 +159,15 @@ def test_flying_shapes_validates_on_scenes_it_neither_trains_nor_tests_on(tiny_c
         build_dataset(ft3d, "val")
 
 
+@pytest.mark.parametrize("splits", [("data.train_split=val",),
+                                    ("data.train_split=test", "data.val_split=test")])
+def test_validating_on_the_training_split_is_refused(tiny_config, splits):
+    # The first val_length training scenes would be validated on: the fit, not held-out error.
+    with pytest.raises(ConfigError, match="data.val_split '(val|test)' is the split training"):
+        build_dataset(tiny_config(*splits), "val")
+    assert len(build_dataset(tiny_config(*splits, "data.holdout=4"), "val")) == 4
+
+
 def test_a_kitti_test_set_leaves_out_the_pairs_a_checkpoint_trained_on(tiny_config, tmp_path,
                                                                         sparse_kitti):
     sparse_kitti(tmp_path, 5, size=(8, 16))

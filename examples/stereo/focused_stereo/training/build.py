@@ -410,7 +410,8 @@ def build_dataset(cfg: TrainConfig, role: str) -> Dataset[StereoSample]:
     set.
 
     Raises:
-        ConfigError: unknown dataset name or role.
+        ConfigError: unknown dataset name or role, or validation on the training split without
+            ``data.holdout``.
         DatasetError: a dataset that needs ``data.root`` without one, a bad split or parameter,
             or files that do not pair up (the dataset's message, on one line).
         FileNotFoundError: a root without the dataset's layout (the message shows it).
@@ -439,6 +440,11 @@ def build_dataset(cfg: TrainConfig, role: str) -> Dataset[StereoSample]:
             split = data.train_split
         else:
             split = entry.val_split if data.val_split is None else data.val_split
+            if split == data.train_split:  # it would report the fit to the training samples
+                raise ConfigError(
+                    f"data.val_split '{split}' is the split training reads (data.train_split): "
+                    "validate on another split, or hold samples out with data.holdout"
+                )
         dataset = _make(entry.make, data, root, split, transform, cfg.train.seed,
                         not data.holdout)
         if data.holdout:
