@@ -14,6 +14,7 @@ from focused_stereo.training.config import (
     available_presets,
     config_from_dict,
     config_to_dict,
+    config_to_yaml,
     load_config,
     save_config,
     updated_config,
@@ -349,3 +350,16 @@ def test_checkpoint_configs_written_before_the_hidden_head_read_as_single_conv_h
     # a user's file without the key gets today's default
     assert config_from_dict(old).model.confidence_hidden == TrainConfig().model.confidence_hidden
     assert TrainConfig().model.confidence_hidden > 0
+
+
+
+@pytest.mark.parametrize("text", ["1.10", "0x10", "1_000", "1.", "1.0e+3"])
+def test_a_text_key_keeps_a_number_as_it_was_written(tmp_path, text):
+    # YAML reads these as numbers, whose spelling ("1.1", "16") named another folder.
+    assert load_config("cpu-small", overrides=[f"data.root={text}"]).data.root == text
+    path = tmp_path / "c.yaml"
+    path.write_text(f"data:\n  root: {text}\n  difficulty: 0.50\ntrain:\n  seed: 0x10\n")
+    cfg = load_config(path)
+    assert cfg.data.root == text and cfg.data.difficulty == "0.50"
+    assert cfg.train.seed == 16 and type(cfg.train.seed) is int  # not the reader's subclass
+    assert yaml.safe_load(config_to_yaml(cfg))["data"]["root"] == text

@@ -5,7 +5,8 @@ A configuration is a :class:`TrainConfig` with one section per concern: ``data``
 (:class:`OptimConfig`) and ``train`` (:class:`TrainSection`). It is read from a preset name (a YAML
 file shipped in ``focused_stereo/configs``) or a YAML path, then overridden by dotted
 ``section.key=value`` strings (the command line's ``--set``) whose values are parsed as YAML (1.1,
-less its octal, base-60 and date forms: ``010`` is ten) and coerced to the field's declared type::
+less its octal, base-60 and date forms: ``010`` is ten) and coerced to the field's declared type
+(a text key keeps the text as written: ``data.root=1.10`` is the folder ``1.10``)::
 
     cfg = load_config("cpu-small", overrides=["loss.gamma=0.0", "data.crop=[64, 128]"])
 
@@ -34,7 +35,7 @@ import math
 import re
 import types
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -301,7 +302,7 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
         if isinstance(value, bool):
             raise fail()
         if isinstance(value, int):
-            return value
+            return int(value)  # a plain int, not the reader's _ReadInt
         if isinstance(value, str):
             try:
                 return int(value)  # exactly: float() would round a long one ("010" is ten)
@@ -322,6 +323,8 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
         except (TypeError, ValueError, OverflowError):  # an int beyond float's range
             raise fail() from None
     if tp is str:
+        if isinstance(value, (_ReadInt, _ReadFloat)):
+            return value.text  # "1.10" is a folder's name, not the number 1.1
         if isinstance(value, (str, int, float)) and not isinstance(value, bool):
             return str(value)
         raise fail()
@@ -492,6 +495,38 @@ _StrictLoader.add_implicit_resolver(  # YAML 1.1's floats less base 60
                     |\.(?:nan|NaN|NAN))$""", re.X),
     list("-+0123456789."),
 )
+
+
+class _ReadInt(int):
+    """An int read from YAML, with the text it was written as (``text``)."""
+
+    text: str
+
+
+class _ReadFloat(float):
+    """A float read from YAML, with the text it was written as (``text``)."""
+
+    text: str
+
+
+def _keeping_text(kind: type[_ReadInt] | type[_ReadFloat],
+                  construct: Callable[[Any, yaml.ScalarNode], Any]) -> Callable[..., Any]:
+    """A constructor of ``kind`` that also keeps the scalar's text: YAML cannot know that a key
+    is text, so it reads ``root: 1.10`` as 1.1, whose spelling is another folder's; _coerce
+    gives a text key the text as written."""
+
+    def construct_keeping_text(loader: _StrictLoader, node: yaml.ScalarNode) -> Any:
+        value = kind(construct(loader, node))
+        value.text = node.value
+        return value
+
+    return construct_keeping_text
+
+
+_StrictLoader.add_constructor("tag:yaml.org,2002:int",
+                              _keeping_text(_ReadInt, yaml.SafeLoader.construct_yaml_int))
+_StrictLoader.add_constructor("tag:yaml.org,2002:float",
+                              _keeping_text(_ReadFloat, yaml.SafeLoader.construct_yaml_float))
 
 
 def _read_yaml(text: str) -> Any:
