@@ -411,3 +411,22 @@ def test_a_failing_config_or_prediction_write_keeps_the_complete_file(run, tmp_p
     assert line == f"focused-stereo predict: error: {tmp_path / 'o' / 'l_disparity.pfm'}: " \
                    "File too large"
     assert {p: p.read_bytes() for p in (tmp_path / "o").iterdir()} == written
+
+
+@pytest.mark.parametrize("panels", [0, 1])
+def test_a_failing_evaluation_write_names_the_output_not_the_staged_file(run, tmp_path, capsys,
+                                                                       panels):
+    # It named the file in the staging folder, ".evaluate-<random>/roc.png", which the clean-up
+    # had removed by the time the error was printed.
+    out = tmp_path / "eval"
+    out.mkdir()
+    (out / "report.md").write_text("earlier report")
+    with _files_at_most(100):
+        line = _error_line(capsys, "evaluate", [
+            "evaluate", "--checkpoint", str(run / "checkpoints" / "last.pt"), "--dataset",
+            "flying-shapes", "--limit", "1", "--panels", str(panels), "--out", str(out),
+            "--no-progress"])
+    written = out / "roc.png" if panels == 0 else out / "panels" / "0000_test_000000.png"
+    assert line == f"focused-stereo evaluate: error: {written}: File too large"
+    assert [p.name for p in out.iterdir()] == ["report.md"]
+    assert (out / "report.md").read_text() == "earlier report"

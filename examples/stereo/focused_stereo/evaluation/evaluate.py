@@ -296,6 +296,13 @@ def evaluate(
             _write_outputs(staging, metrics, panels, threshold=threshold, title=title,
                            notes=notes)
             _publish(staging, Path(out_dir))
+    except OSError as error:  # a full disk, say
+        if staging is None:
+            raise
+        published = _as_published(error, staging, Path(out_dir))
+        if published is error:
+            raise
+        raise published from error
     finally:
         if staging is not None:
             shutil.rmtree(staging, ignore_errors=True)
@@ -308,6 +315,20 @@ def _staging(out_dir: Path) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     with naming(out_dir):
         return Path(tempfile.mkdtemp(prefix=".evaluate-", dir=out_dir))
+
+
+def _as_published(error: OSError, staging: Path, out_dir: Path) -> OSError:
+    """``error`` naming, for each staged file it names, the file of ``out_dir`` that it was to
+    become: the staging folder is gone when the error is reported. ``error`` itself if it names
+    none."""
+    names = [name for name in (error.filename, error.filename2) if name is not None]
+    published = list(dict.fromkeys(  # os.replace's source and target become one path
+        str(out_dir / Path(name).relative_to(staging))
+        if isinstance(name, str) and Path(name).is_relative_to(staging) else name
+        for name in names))
+    if published == names:
+        return error
+    return OSError(error.errno, error.strerror or str(error), *published[:1], None, *published[1:])
 
 
 # The outputs an evaluation owns in its folder; what the new one does not write goes, so that an
