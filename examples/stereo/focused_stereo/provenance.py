@@ -7,6 +7,7 @@ vector instructions, and a change of rounding in the code changes them as much. 
 
 from __future__ import annotations
 
+import os
 import platform
 import subprocess
 from pathlib import Path
@@ -23,8 +24,11 @@ def git_revision(path: Path) -> str | None:
     """The commit checked out at ``path``, with ``-dirty`` if tracked files differ from it; None
     outside a git checkout (an installed package) or without git."""
     def git(*args: str) -> str:
+        # No optional locks: "status" would refresh the index under .git/index.lock, failing a
+        # git command that the user runs meanwhile (a git before 2.15 ignores the variable).
         return subprocess.run(["git", "-C", str(path), *args], capture_output=True, text=True,
-                              check=True, timeout=10).stdout.strip()
+                              check=True, timeout=10,
+                              env={**os.environ, "GIT_OPTIONAL_LOCKS": "0"}).stdout.strip()
     try:
         commit = git("rev-parse", "HEAD")
         dirty = git("status", "--porcelain", "--untracked-files=no")

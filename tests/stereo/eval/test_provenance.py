@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 
 import torch
@@ -30,6 +31,22 @@ def test_revision_is_the_checked_out_commit_and_marks_changed_tracked_files(tmp_
     assert git_revision(tmp_path) == commit
     (tmp_path / "code.py").write_text("x = 2\n")
     assert git_revision(tmp_path) == f"{commit}-dirty"
+
+
+def test_the_revision_leaves_the_checkouts_index_alone(tmp_path):
+    # "git status" refreshes the index under .git/index.lock: a user's git command at that
+    # moment failed ("index.lock: File exists"), and one killed there (a full disk) left it.
+    _git(tmp_path, "init", "-q")
+    code = tmp_path / "code.py"
+    code.write_text("x = 1\n")
+    _git(tmp_path, "add", "code.py")
+    _git(tmp_path, "commit", "-q", "-m", "one")
+    index = tmp_path / ".git" / "index"
+    before = index.stat()
+    os.utime(code, ns=(before.st_mtime_ns + 10**9,) * 2)  # same content: only a stat refresh
+    assert git_revision(tmp_path) == _git(tmp_path, "rev-parse", "HEAD")
+    after = index.stat()
+    assert (after.st_ino, after.st_mtime_ns) == (before.st_ino, before.st_mtime_ns)
 
 
 def test_provenance_names_the_versions_and_the_machine():
