@@ -24,6 +24,8 @@ from __future__ import annotations
 import json
 import math
 import multiprocessing
+import signal
+import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -88,26 +90,75 @@ def _training_seconds(log: Path) -> float:
     return round(seconds + elapsed, 1)
 
 
-def _one_thread() -> None:
+# Set in a worker process: SIGTERM came (the study is stopping), a task is running.
+_stopping = False
+_in_task = False
+
+
+def _start_worker() -> None:
+    """A worker runs one thread, and only the study stops it: Ctrl-C, sent to the terminal's
+    whole process group, is left to the study, whose SIGTERM ends the running task as Ctrl-C
+    ends a run in one process (its atomic writes remove their temporaries)."""
     torch.set_num_threads(1)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _stop_worker)
+
+
+def _stop_worker(signum: int, frame: object) -> None:
+    global _stopping
+    _stopping = True
+    if _in_task:  # idle, the worker waits for the pool's word to exit, as it does after one
+        raise KeyboardInterrupt
+
+
+def _in_worker(fn: Callable, *args):
+    global _in_task
+    if _stopping:  # a task the pool had queued before the study stopped
+        raise KeyboardInterrupt
+    _in_task = True
+    try:
+        return fn(*args)
+    finally:
+        _in_task = False
 
 
 class _Runner:
     """Runs tasks inline (``jobs == 1``) or in a pool of one-thread processes."""
+
+    # How long the workers get to end their tasks once stopped, before they are killed.
+    STOP_SECONDS = 10.0
 
     def __init__(self, jobs: int) -> None:
         self._pool = None
         if jobs > 1:
             self._pool = ProcessPoolExecutor(
                 max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
-                initializer=_one_thread)
+                initializer=_start_worker)
 
     def submit(self, fn: Callable, *args) -> Future:
         if self._pool is not None:
-            return self._pool.submit(fn, *args)
+            return self._pool.submit(_in_worker, fn, *args)
         future: Future = Future()
         future.set_result(fn(*args))
         return future
+
+    def stop(self) -> None:
+        """Ends the running tasks now, which close would wait for (on Ctrl-C, hours of
+        training), and starts no other; the workers exit as after a finished study."""
+        if self._pool is None:
+            return
+        # The executor has no public handle on its processes before Python 3.14.
+        processes = list((self._pool._processes or {}).values())
+        for process in processes:
+            process.terminate()
+        # One stuck in native code would keep the shutdown waiting.
+        watchdog = threading.Timer(self.STOP_SECONDS,
+                                   lambda: [process.kill() for process in processes])
+        watchdog.start()
+        try:
+            self._pool.shutdown(cancel_futures=True)
+        finally:
+            watchdog.cancel()
 
     def close(self) -> None:
         if self._pool is not None:
@@ -255,6 +306,9 @@ def run_study(
         runs = [run for seed in range(seeds)
                 for run in _runs_of_seed(seed, evaluations[seed].result(), gammas,
                                          paper_loss_gammas, seconds[seed])]
+    except BaseException:  # Ctrl-C, SIGTERM, or a run that failed: the others stop too
+        runner.stop()
+        raise
     finally:
         runner.close()
     study = {

@@ -2,13 +2,22 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import pytest
 import torch
 from focused_stereo.cli import main
 from focused_stereo.errors import ConfigError
+from focused_stereo.files import TEMPORARY_PATTERN
 from focused_stereo.reproduce import ablation_grid
 from focused_stereo.study import _training_seconds, run_study, summarize, t_quantile_975
 
@@ -83,6 +92,55 @@ def test_interrupted_study_continues_without_training_again(toy_study):
         metrics = json.loads((out / f"seed{seed}" / "eval" / "metrics.json").read_text())
         assert metrics["num_images"] == 3
     assert wider["budget"]["test_images"] == 3 and len(wider["runs"]) == 10
+
+
+def _workers_of(pid):
+    """The pids of the pool's worker processes of process ``pid``."""
+    workers = []
+    for entry in Path("/proc").iterdir():
+        try:
+            parent = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            if parent == pid and b"spawn_main" in (entry / "cmdline").read_bytes():
+                workers.append(int(entry.name))
+        except (OSError, ValueError, IndexError):  # not a process, or one that ended
+            continue
+    return workers
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc (Linux)")
+@pytest.mark.parametrize(("sent", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_an_interrupted_study_with_jobs_stops_its_runs_now(tmp_path, sent, code):
+    # It waited for the running trainings to finish (--jobs 2: pool.shutdown waits), and on
+    # Ctrl-C the workers, in the terminal's process group too, went on to the next queued run.
+    out = tmp_path / "study"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "focused_stereo", "study", "--budget", "quick", "--seeds", "2",
+         "--gamma", "0", "--jobs", "2", "--iterations", "2", "--pretrain-iterations", "100000",
+         "--test-images", "2", "--no-progress", "--out", str(out)],
+        stderr=subprocess.PIPE, text=True)
+    workers = []
+    try:
+        logs = [out / f"seed{seed}" / "pretrain" / "log.jsonl" for seed in (0, 1)]
+        deadline = time.monotonic() + 180
+        while not all(log.exists() and log.stat().st_size for log in logs):  # both training
+            assert process.poll() is None and time.monotonic() < deadline
+            time.sleep(0.1)
+        workers = _workers_of(process.pid)
+        assert len(workers) == 2
+        process.send_signal(sent)
+        _, err = process.communicate(timeout=30)  # their 100000 steps would take hours
+    finally:
+        alive = [pid for pid in workers if Path(f"/proc/{pid}").exists()]
+        for pid in [process.pid, *alive]:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+    assert process.returncode == code, err
+    assert err == "focused-stereo study: interrupted\n"
+    assert not alive
+    # As an interrupted single-job study: no temporaries; the runs start again when continued.
+    assert not [p for p in out.rglob("*") if re.fullmatch(TEMPORARY_PATTERN, p.name)]
+    assert sorted(p.name for p in out.rglob("*") if p.is_file()) == [
+        "config.yaml", "config.yaml", "log.jsonl", "log.jsonl"]
 
 
 def _runs(epe_focused, epe_baseline, epe_pretrained, ratios):
