@@ -430,3 +430,22 @@ def test_a_failing_evaluation_write_names_the_output_not_the_staged_file(run, tm
     assert line == f"focused-stereo evaluate: error: {written}: File too large"
     assert [p.name for p in out.iterdir()] == ["report.md"]
     assert (out / "report.md").read_text() == "earlier report"
+
+
+def test_a_run_removes_what_a_killed_run_left_of_its_own_writes_only(tmp_path, capsys):
+    # Only checkpoints/ was cleaned: a run killed while rewriting config.yaml or log.jsonl left
+    # its temporary in the run folder for good. A user's file of that form stays.
+    import time
+
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    stale = [run_dir / ".config.yaml.k2_x9abc.tmp", run_dir / ".log.jsonl.q1w2e3r4.tmp"]
+    kept = [run_dir / ".notes.20240101.tmp", run_dir / ".config.yaml.young123.tmp"]
+    past = time.time() - 120
+    for path in [*stale, *kept]:
+        path.write_text("partial")
+        if path != kept[1]:  # a live writer's, modified just now
+            os.utime(path, (past, past))
+    assert main(_train_args(run_dir)) == 0
+    capsys.readouterr()
+    assert [path for path in [*stale, *kept] if path.exists()] == kept

@@ -40,7 +40,7 @@ import random
 import re
 import time
 import warnings
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -97,22 +97,28 @@ def atomic_save(obj: dict[str, Any], path: Path) -> None:
     atomic_write(path, lambda file: torch.save(envelope, file))
 
 
-def remove_stale_temporaries(folder: str | os.PathLike, min_age_s: float = 60.0) -> list[Path]:
+def remove_stale_temporaries(folder: str | os.PathLike, min_age_s: float = 60.0, *,
+                             of: Sequence[str] | None = None) -> list[Path]:
     """Delete the temporaries of atomic writes left in ``folder`` by killed processes.
 
     Only files named as :mod:`focused_stereo.files` names them and not modified for
-    ``min_age_s`` seconds are removed (a live writer touches its file as it writes). Call it
-    before a run writes again.
+    ``min_age_s`` seconds are removed (a live writer touches its file as it writes); with
+    ``of``, only the temporaries of the files of these names (in a folder that holds others'
+    files too, a user's own ``.notes.20240101.tmp`` is not one). Call it before a run writes
+    again.
     Returns the removed paths; a missing folder has none.
     """
     folder = Path(folder)
     if not folder.is_dir():
         return []
+    owned = None if of is None else {f".{name}" for name in of}
     removed = []
     now = time.time()
     with os.scandir(folder) as entries:
         for entry in entries:
             if not (_TEMPORARY.fullmatch(entry.name) and entry.is_file(follow_symlinks=False)):
+                continue
+            if owned is not None and entry.name.rsplit(".", 2)[0] not in owned:
                 continue
             try:
                 if now - entry.stat(follow_symlinks=False).st_mtime < min_age_s:

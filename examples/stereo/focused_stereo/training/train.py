@@ -308,6 +308,8 @@ class _Trainer:
         cfg, ctx = self.cfg, self.ctx
         if ctx.is_main:  # what a process killed while saving left behind
             remove_stale_temporaries(self.checkpoint_dir)
+            # --run-dir may be a folder with the user's files: only those of the run's own
+            remove_stale_temporaries(self.run_dir, of=("config.yaml", self.log.path.name))
         self.resumed = resume
         if resume:
             self._resume()
