@@ -449,3 +449,32 @@ def test_a_run_removes_what_a_killed_run_left_of_its_own_writes_only(tmp_path, c
     assert main(_train_args(run_dir)) == 0
     capsys.readouterr()
     assert [path for path in [*stale, *kept] if path.exists()] == kept
+
+
+def test_an_evaluation_removes_the_staging_folders_of_killed_ones_only(run, tmp_path, capsys):
+    # An evaluation killed (SIGKILL) before its clean-up left .evaluate-<random>/ in --out for
+    # good. A live one holds a lock on its folder; one just made may not hold it yet.
+    fcntl = pytest.importorskip("fcntl")
+    import time
+
+    out = tmp_path / "eval"
+    folders = {name: out / name for name in (".evaluate-dead_k2j", ".evaluate-live_k2j",
+                                             ".evaluate-youngk2j", ".evaluate-notes")}
+    for folder in folders.values():
+        folder.mkdir(parents=True)
+        (folder / "roc.png").write_bytes(b"partial")
+    past = time.time() - 120
+    for name in (".evaluate-dead_k2j", ".evaluate-live_k2j", ".evaluate-notes"):
+        os.utime(folders[name], (past, past))
+    live = os.open(folders[".evaluate-live_k2j"], os.O_RDONLY)
+    try:
+        fcntl.flock(live, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert main(["evaluate", "--checkpoint", str(run / "checkpoints" / "last.pt"),
+                     "--dataset", "flying-shapes", "--limit", "1", "--out", str(out),
+                     "--no-progress"]) == 0
+    finally:
+        os.close(live)
+    capsys.readouterr()
+    assert sorted(p.name for p in out.glob(".evaluate-*")) == [
+        ".evaluate-live_k2j", ".evaluate-notes", ".evaluate-youngk2j"]
+    assert (out / "metrics.json").exists()

@@ -22,11 +22,14 @@ metrics of the whole test set (rank 0 writes).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
+import re
 import shutil
 import tempfile
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,6 +54,11 @@ from focused_stereo.training.build import uses_confidence
 from focused_stereo.training.checkpoint import load_model
 from focused_stereo.training.config import TrainConfig
 from focused_stereo.training.distributed import DistContext, all_reduce_sum, resolve_device
+
+try:
+    import fcntl
+except ImportError:  # Windows: staging folders of killed evaluations stay
+    fcntl = None  # type: ignore[assignment]
 
 __all__ = [
     "DEFAULT_RESOLUTIONS",
@@ -268,7 +276,8 @@ def evaluate(
     first = min(num_panels, count) if out_dir is not None else 0
     indices = [*(range(first) if ctx.is_main else ()),
                *range(first + ctx.rank, count, ctx.world_size)]
-    staging = _staging(Path(out_dir)) if out_dir is not None and ctx.is_main else None
+    staging, lock = (_staging(Path(out_dir)) if out_dir is not None and ctx.is_main
+                     else (None, None))
     panels: list[str] = []
     try:
         bar = tqdm(indices, desc="evaluate", unit="pair", disable=not progress or not ctx.is_main,
@@ -306,15 +315,59 @@ def evaluate(
     finally:
         if staging is not None:
             shutil.rmtree(staging, ignore_errors=True)
+        if lock is not None:
+            os.close(lock)
     return metrics
 
 
-def _staging(out_dir: Path) -> Path:
+def _staging(out_dir: Path) -> tuple[Path, int | None]:
+    """A new staging folder in ``out_dir`` and the descriptor that holds its lock (None where
+    the system has no flock), after removing those of evaluations killed before their clean-up.
+    """
     # Next to the destination so the final moves are renames on one file system; a failure
     # names the destination, not the random name mkdtemp tried.
     out_dir.mkdir(parents=True, exist_ok=True)
+    _remove_dead_stagings(out_dir)
     with naming(out_dir):
-        return Path(tempfile.mkdtemp(prefix=".evaluate-", dir=out_dir))
+        staging = Path(tempfile.mkdtemp(prefix=".evaluate-", dir=out_dir))
+    if fcntl is None:
+        return staging, None
+    lock = os.open(staging, os.O_RDONLY)
+    # Where the file system has no locks (some network ones), no one else can take it either,
+    # so the folder is never removed as a dead one's.
+    with contextlib.suppress(OSError):
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    return staging, lock
+
+
+# mkdtemp's names; a folder younger than this may be one whose lock is not taken yet.
+_STAGING = re.compile(r"\.evaluate-[a-z0-9_]{8}")
+_STAGING_MIN_AGE_S = 60.0
+
+
+def _remove_dead_stagings(out_dir: Path) -> None:
+    """Removes the staging folders that no live evaluation holds: the kernel drops a flock when
+    its process ends, even by SIGKILL, and only such a process left its staging folder behind.
+    """
+    if fcntl is None:
+        return
+    for path in out_dir.iterdir():
+        if not _STAGING.fullmatch(path.name) or path.is_symlink() or not path.is_dir():
+            continue
+        try:
+            if time.time() - path.stat().st_mtime < _STAGING_MIN_AGE_S:
+                continue
+            held = os.open(path, os.O_RDONLY)
+        except OSError:
+            continue
+        try:
+            fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:  # a live evaluation's, or locks unsupported: kept
+            continue
+        else:
+            shutil.rmtree(path, ignore_errors=True)
+        finally:
+            os.close(held)
 
 
 def _as_published(error: OSError, staging: Path, out_dir: Path) -> OSError:
