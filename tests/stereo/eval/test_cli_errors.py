@@ -478,3 +478,26 @@ def test_an_evaluation_removes_the_staging_folders_of_killed_ones_only(run, tmp_
     assert sorted(p.name for p in out.glob(".evaluate-*")) == [
         ".evaluate-live_k2j", ".evaluate-notes", ".evaluate-youngk2j"]
     assert (out / "metrics.json").exists()
+
+
+def test_predict_removes_what_a_killed_predict_left_of_its_own_files_only(run, tmp_path,
+                                                                         capsys):
+    import time
+
+    from PIL import Image
+
+    for name in ("l.png", "r.png"):
+        Image.new("RGB", (64, 32), "gray").save(tmp_path / name)
+    out = tmp_path / "o"
+    out.mkdir()
+    stale = [out / ".l_disparity.pfm.k2_x9abc.tmp", out / ".l_confidence.png.q1w2e3r4.tmp"]
+    kept = [out / ".notes.20240101.tmp", out / ".l.png.k2_x9abc.tmp"]
+    past = time.time() - 120
+    for path in [*stale, *kept]:
+        path.write_text("partial")
+        os.utime(path, (past, past))
+    assert main(["predict", "--checkpoint", str(run / "checkpoints" / "last.pt"),
+                 str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--out", str(out),
+                 "--no-progress"]) == 0
+    capsys.readouterr()
+    assert [path for path in [*stale, *kept] if path.exists()] == kept

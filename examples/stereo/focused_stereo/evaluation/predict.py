@@ -31,6 +31,7 @@ from focused_stereo.data.io import read_image, write_kitti_disparity, write_pfm
 from focused_stereo.errors import UserError
 from focused_stereo.evaluation.plots import confidence_to_gray, disparity_to_color, save_png
 from focused_stereo.models import Prediction, left_right_consistency
+from focused_stereo.training.checkpoint import remove_stale_temporaries
 
 __all__ = ["PredictionFiles", "find_pairs", "parse_resolution", "predict_files", "predict_many",
            "predict_pair", "read_pair_list", "resize_prediction"]
@@ -169,6 +170,8 @@ def predict_files(
         out_dir / f"{stem}_confidence.png" if has_confidence else None,
         out_dir / f"{stem}_confidence.pfm" if has_confidence else None,
     )
+    # What a predict killed while writing them left (out_dir may hold the user's own files).
+    remove_stale_temporaries(out_dir, of=[f"{stem}{suffix}" for suffix in _OUTPUT_SUFFIXES])
     write_pfm(files.disparity_pfm, disparity)
     save_png(files.disparity_png, disparity_to_color(disparity))
     # clipped where finite: a non-finite prediction (+inf included) is written as 0, "invalid"
@@ -183,6 +186,10 @@ def predict_files(
         for stale in (f"{stem}_confidence.png", f"{stem}_confidence.pfm"):
             (out_dir / stale).unlink(missing_ok=True)
     return files
+
+
+_OUTPUT_SUFFIXES = ("_disparity.pfm", "_disparity.png", "_disparity_16bit.png",
+                    "_confidence.png", "_confidence.pfm")
 
 
 def _images(spec: str, what: str) -> list[Path]:
