@@ -13,6 +13,7 @@ from focused_stereo.training.build import (
     build_loss,
     build_model,
     build_test_set,
+    settings_of_test_set,
     trained_pairs,
     uses_confidence,
 )
@@ -191,3 +192,15 @@ def test_a_kitti_test_set_leaves_out_the_pairs_a_checkpoint_trained_on(tiny_conf
         trained_pairs("kitti2012", pretrained, 5)
     with pytest.raises(DatasetError, match="trained on all 5 pairs of split 'training'"):
         build_test_set("kitti2015", tmp_path, tiny_config(*kitti))  # holdout 0
+
+
+def test_the_test_scenes_depend_on_the_difficulty_level_not_its_spelling():
+    # A text key keeps a number as written, so two checkpoints may spell one level two ways;
+    # evaluating them together compares these settings.
+    def settings(difficulty):
+        cfg = load_config("cpu-small", overrides=[f"data.difficulty={difficulty}"])
+        return settings_of_test_set("flying-shapes", cfg)["data.difficulty"]
+
+    assert settings("0.50") == settings("0.5") == settings(".5") == 0.5
+    assert settings("0.5") != settings("0.6")
+    assert settings("easy") == "easy"

@@ -260,7 +260,8 @@ _DATASETS: dict[str, DatasetEntry] = {
         test_settings=lambda cfg: {
             "data.size": cfg.data.size, "data.val_length": cfg.data.val_length,
             "data.max_disparity": cfg.data.max_disparity,
-            "data.difficulty": cfg.data.difficulty, "train.seed": cfg.train.seed,
+            # the level, not its spelling: 0.50 and 0.5 render the same scenes
+            "data.difficulty": parse_difficulty(cfg.data.difficulty), "train.seed": cfg.train.seed,
         },
     ),
     "flyingthings3d": DatasetEntry(
