@@ -66,17 +66,18 @@ def optimal_confidence(
     other map or prior, a vectorised numeric search over the logit :math:`z` is used, of the loss
     exactly as the losses compute it from logits (``focused_l1_loss(..., logits=z)``): it is
     evaluated at the logits of :math:`c = i / 128`, :math:`0 < i < 128`, and, beyond them, at a
-    geometric progression in :math:`|z|` (ratio :math:`2^{1/4}`) out to where :math:`\sigma(z)`
-    rounds to 1 or 0, with a margin of 2 (:math:`z \approx 19` and :math:`-106` in float32, 39
-    and :math:`-747` in float64). Each of the grid's two lowest local minima is refined between
-    its neighbours: where the loss's slope (the losses' own gradient) changes sign there, by
-    bisection on the slope to the dtype's resolution of :math:`z`; elsewhere (a plateau, the
-    grid's end) by 40 golden-section steps on the value, and the grid point competes too. Beyond
-    the grid :math:`c` no longer changes, so the loss of every error there is a constant plus the
-    same function of :math:`z` (the prior's and the ridge's terms): one scalar search of each
-    such tail, out to the dtype's largest number, serves every element. The candidate with the
-    lowest loss wins. Without the ridge, where the loss falls (or stays level) out to the largest
-    logit, its limit :math:`c^* = 1` or 0 (an infinite logit) is the answer.
+    geometric progression in :math:`|z|` (ratio :math:`2^{1/4}`) out to where both
+    :math:`\sigma(z)` and :math:`1 - \sigma(z) = \sigma(-z)` round to 1 or 0, with a margin of 2
+    (:math:`|z| \approx 106` in float32, 747 in float64). Each of the grid's two lowest local
+    minima is refined between its neighbours: where the loss's slope (the losses' own gradient)
+    changes sign there, by bisection on the slope to the dtype's resolution of :math:`z`;
+    elsewhere (a plateau, the grid's end) by 40 golden-section steps on the value, and the grid
+    point competes too. Beyond the grid neither :math:`c` nor :math:`1 - c` changes, so the loss
+    of every error there is a constant plus the same function of :math:`z` (the prior's and the
+    ridge's terms): one scalar search of each such tail, out to the dtype's largest number,
+    serves every element. The candidate with the lowest loss wins. Without the ridge, where the
+    loss falls (or stays level) out to the largest logit, its limit :math:`c^* = 1` or 0 (an
+    infinite logit) is the answer.
 
     The result is a global minimiser over every logit of the dtype. The slope is accurate to the
     dtype's epsilon in its terms, while the loss's value cannot tell points apart within about
@@ -85,7 +86,7 @@ def optimal_confidence(
     and its loss is the lowest to within the loss's rounding; where golden-section search stands
     in, to about :math:`\sqrt{\epsilon}`, :math:`3 \cdot 10^{-4}` in :math:`c` for float32. It can
     miss the global minimum only where the grid ranks a third local minimum below it, or where
-    two minima share one grid cell. The search evaluates the loss at about 150 (float32) or 170
+    two minima share one grid cell. The search evaluates the loss at about 160 (float32) or 190
     (float64) logits per element at once.
 
     A Beta prior with :math:`\beta < 1` (or :math:`\alpha < 1`) pulls the optimal logit to about
@@ -210,15 +211,15 @@ def _loss(e: Tensor, z: Tensor, variance: VarianceMap, prior: Prior, penalty: fl
     return torch.where(torch.isnan(value), math.inf, value)
 
 
-def _saturation(dtype: torch.dtype) -> tuple[float, float]:
-    """Logits beyond which sigmoid rounds to exactly 1 (the first) or 0 (beyond minus the
-    second) in ``dtype``, with a margin of 2: there ``b(c)`` no longer changes."""
+def _saturation(dtype: torch.dtype) -> float:
+    """The logit beyond which, on either side, sigmoid rounds to exactly 1 and 0 in ``dtype``,
+    with a margin of 2 for the rounding of exp: there ``c`` and ``1 - c`` no longer change."""
     info = torch.finfo(dtype)
-    # 1 - sigmoid(z) ~ exp(-z) is below half the spacing of the numbers just under 1, and
-    # sigmoid(-z) ~ exp(-z) below half the smallest subnormal number.
-    upper = math.log(4.0 / info.eps) + 2.0
-    lower = math.log(2.0) - math.log(info.tiny) - math.log(info.eps) + 2.0
-    return upper, lower
+    # sigmoid(-|z|) ~ exp(-|z|) is below half the smallest subnormal number. Where c merely
+    # rounds to 1 (exp(-z) below eps / 4, z ~ 17 in float32) is not enough: the losses take
+    # 1 - c as sigmoid(-z), and LinearVariance's b = b_min + k (1 - c) still changes with it
+    # there where k / b_min is large (to z ~ 30 for b_min = 1e-6 k), and so with the error.
+    return math.log(2.0) - math.log(info.tiny) - math.log(info.eps) + 2.0
 
 
 def _geometric(start: float, stop: float, ratio: float) -> list[float]:
@@ -230,11 +231,9 @@ def _geometric(start: float, stop: float, ratio: float) -> list[float]:
 def _logit_grid(dtype: torch.dtype, device: torch.device) -> Tensor:
     """The search grid, ascending: the logits of c = i / 128 for 0 < i < 128, then a geometric
     progression in |z| out to where sigmoid saturates on either side."""
-    upper, lower = _saturation(dtype)
     middle = [math.log(i / (_CELLS - i)) for i in range(1, _CELLS)]
-    edge = middle[-1]
-    right = _geometric(edge, upper, _NEAR_RATIO)
-    left = [-z for z in reversed(_geometric(edge, lower, _NEAR_RATIO))]
+    right = _geometric(middle[-1], _saturation(dtype), _NEAR_RATIO)
+    left = [-z for z in reversed(right)]
     return torch.tensor(left + middle + right, dtype=torch.float64).to(dtype=dtype, device=device)
 
 
@@ -299,14 +298,14 @@ def _far_tail(
     """Where the loss is lowest beyond the saturation logit on the side ``sign``: the logit to
     report and the finite logit to evaluate it at.
 
-    There ``c = sigmoid(z)`` is exactly 1 (or 0), so the loss of every error is a constant plus
-    the same function of ``z`` (the prior's and the ridge's terms): one scalar search at e = 0
-    serves every element. It runs out to the dtype's largest logit; where the loss is lowest there
-    without a ridge (it decreases towards, or stays at, its limit at c = 1 or 0) the infinite
-    logit is reported.
+    There ``c = sigmoid(z)`` is exactly 1 (or 0) and ``1 - c`` exactly 0 (or 1), so the loss of
+    every error is a constant plus the same function of ``z`` (the prior's and the ridge's
+    terms): one scalar search at e = 0 serves every element. It runs out to the dtype's largest
+    logit; where the loss is lowest there without a ridge (it decreases towards, or stays at,
+    its limit at c = 1 or 0) the infinite logit is reported.
     """
     dtype, device = e.dtype, e.device
-    start = _saturation(dtype)[0 if sign > 0 else 1]
+    start = _saturation(dtype)
     largest = torch.finfo(dtype).max
     steps = _geometric(start, largest / _FAR_RATIO, _FAR_RATIO) + [largest]
     z = sign * torch.tensor([start] + steps, dtype=torch.float64).clamp(max=largest).to(dtype)

@@ -19,7 +19,7 @@ from focused_loss import (
     optimal_confidence,
 )
 from focused_loss.functional import _linear_power
-from focused_loss.optimum import _numeric
+from focused_loss.optimum import _numeric, _saturation
 from focused_loss.priors import resolve as resolve_prior
 from focused_loss.variance import resolve as resolve_variance
 
@@ -154,6 +154,38 @@ def test_beta_prior_below_one_pulls_the_logit_beyond_where_c_rounds(dtype):
     # alpha < 1 on the other side: -(1 - alpha) / lambda
     z = _optimal_logit(torch.tensor([1.0], dtype=dtype), prior=BetaPrior(0.5, 2.0))
     torch.testing.assert_close(z, torch.tensor([-0.5 / 0.003], dtype=dtype), atol=1e-3, rtol=0)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_beyond_the_grid_neither_c_nor_its_complement_changes(dtype):
+    # What the far tails' one search at e = 0 relies on: LinearVariance takes b from 1 - c =
+    # sigmoid(-z), so c alone rounding to 1 is not enough.
+    z = _saturation(dtype) * torch.tensor([1.0, 2.0, 1e3], dtype=dtype)
+    for logit in (z, -z):
+        assert torch.equal(torch.sigmoid(logit), (logit > 0).to(dtype))
+        assert torch.equal(torch.sigmoid(-logit), (logit < 0).to(dtype))
+
+
+def test_the_optimum_beyond_where_only_c_rounds_to_1():
+    # b = b_min + k (1 - c) with k / b_min = 2**20 still changes with z = 22 in float32, where c
+    # is 1. The search stopped at z = 19.3 and took the tail's optimum for e = 0 (z = 22.27) for
+    # every error below b_min, 4e-5 (40 ulps) above the minimum at e = b_min / 2 (z = 21.61).
+    vmap, penalty = LinearVariance(1.0, 1.0 + 2.0**-20), 1e-5
+    e = torch.tensor([0.25, 0.5, 0.9]) * vmap.b_min
+    z_ref = _brute_force(e, vmap, UniformPrior(), penalty)
+    z = _numeric(e, vmap, UniformPrior(), penalty)
+    excess = (_loss_from_logits(e, z, vmap, UniformPrior(), penalty)
+              - _loss_from_logits(e, z_ref, vmap, UniformPrior(), penalty))
+    assert torch.all(excess < 2e-6), excess
+    torch.testing.assert_close(z.double(), z_ref, atol=1e-2, rtol=0.0)
+    # With a second minimum at c = 0 of a loss between the two, c* came out 0, not 1: the
+    # prior's pull to c = 0 is tuned to a loss 2.4e-5 above the minimum at z = 21.61.
+    prior = BetaPrior(1.0 - 0.01634648, 1.0)
+    e = e[1:2]
+    right = _loss_from_logits(e, torch.tensor([21.61]), vmap, prior, penalty)
+    left = _loss_from_logits(e, torch.tensor([-0.01634648 / penalty]), vmap, prior, penalty)
+    assert 1e-5 < (left - right).item() < 3e-5
+    assert optimal_confidence(e, variance=vmap, prior=prior, logit_penalty=penalty).item() == 1.0
 
 
 def test_without_the_ridge_a_prior_below_one_gives_the_end():
