@@ -19,7 +19,7 @@ from focused_loss import (
     optimal_confidence,
 )
 from focused_loss.functional import _linear_power
-from focused_loss.optimum import _numeric, _saturation
+from focused_loss.optimum import _golden, _numeric, _saturation
 from focused_loss.priors import resolve as resolve_prior
 from focused_loss.variance import resolve as resolve_variance
 
@@ -186,6 +186,20 @@ def test_the_optimum_beyond_where_only_c_rounds_to_1():
     left = _loss_from_logits(e, torch.tensor([-0.01634648 / penalty]), vmap, prior, penalty)
     assert 1e-5 < (left - right).item() < 3e-5
     assert optimal_confidence(e, variance=vmap, prior=prior, logit_penalty=penalty).item() == 1.0
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_golden_section_finds_c_to_the_square_root_of_eps(dtype):
+    # The documented accuracy where golden-section search stands in for the slope's bisection,
+    # from the widest bracket it gets, two grid cells (2 / 128 in c). The built-in maps and
+    # priors reach it only on plateaus of the dtype's loss, where any point does; a map or
+    # prior whose slope cannot bracket a minimum gets this. About 28 steps guarantee it in
+    # float64 (0.618**28 / 128 < 1.5e-8), 8 in float32; fewer than 26 miss it here.
+    c0 = torch.tensor([0.3, 0.50390625, 0.7, 0.98, 0.9920875], dtype=dtype)
+    cell = torch.floor(c0 * 128)
+    lo, hi = torch.logit((cell - 1) / 128), torch.logit((cell + 1) / 128)
+    z = _golden(lambda x: (torch.sigmoid(x) - c0).square(), lo, hi)
+    assert (torch.sigmoid(z) - c0).abs().max() <= torch.finfo(dtype).eps ** 0.5
 
 
 def test_without_the_ridge_a_prior_below_one_gives_the_end():
