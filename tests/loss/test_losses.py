@@ -484,12 +484,14 @@ def test_nan_prediction_is_not_hidden():
 @pytest.mark.parametrize("reduction", ["mean", "sum", "none"])
 def test_empty_mask_gives_zero_with_zero_gradients(reduction):
     pred, target, logits, mask = _inputs()
-    for fn, _, _ in [*LOSSES.values(), (FF.masked_l1_loss, None, None)]:
-        kwargs = {} if fn is FF.masked_l1_loss else {"logits": logits}
-        loss = fn(pred, target, mask=torch.zeros_like(mask), reduction=reduction, **kwargs)
-        assert torch.all(loss == 0)
-        grads = torch.autograd.grad(loss.sum(), [pred, *kwargs.values()])
-        assert all(torch.all(g == 0) for g in grads)
+    # Float weights that are all 0 too: "mean" divides them by their largest, which is then 0.
+    for empty in (torch.zeros_like(mask), torch.zeros(mask.shape, dtype=torch.float64)):
+        for fn, _, _ in [*LOSSES.values(), (FF.masked_l1_loss, None, None)]:
+            kwargs = {} if fn is FF.masked_l1_loss else {"logits": logits}
+            loss = fn(pred, target, mask=empty, reduction=reduction, **kwargs)
+            assert torch.all(loss == 0)
+            grads = torch.autograd.grad(loss.sum(), [pred, *kwargs.values()])
+            assert all(torch.all(g == 0) for g in grads)
 
 
 def test_autocast_cpu_bfloat16():
@@ -759,12 +761,31 @@ def test_reduce_loss_weights_broadcast_and_empty():
     torch.testing.assert_close(FF.reduce_loss(loss, mask), loss[0].mean())
     torch.testing.assert_close(FF.reduce_loss(loss, mask, "sum"), loss[0].sum())
     assert FF.reduce_loss(loss, mask, "none").shape == loss.shape
-    empty = FF.reduce_loss(loss, torch.zeros_like(mask))
-    (g,) = torch.autograd.grad(empty, loss)
-    assert empty.item() == 0 and torch.all(g == 0)
+    for zeros in (torch.zeros_like(mask), torch.zeros(mask.shape)):
+        empty = FF.reduce_loss(loss, zeros)
+        (g,) = torch.autograd.grad(empty, loss)
+        assert empty.item() == 0 and torch.all(g == 0)
     with pytest.raises(ValueError, match="reduction"):
         FF.reduce_loss(loss, reduction="max")
 
+
+
+@pytest.mark.parametrize("reduction", ["mean", "sum", "none"])
+@pytest.mark.parametrize("kind", ["bool", "float"])
+def test_reduce_loss_drops_a_non_finite_loss_where_the_weight_is_zero(kind, reduction):
+    # As its docstring says: 0 * NaN and 0 * inf would be NaN.
+    loss = torch.tensor([1.0, math.nan, 3.0, math.inf], dtype=torch.float64, requires_grad=True)
+    w = [0.5, 0.0, 2.0, 0.0]
+    weight = torch.tensor(w, dtype=torch.float64) if kind == "float" else torch.tensor(w) > 0
+    if kind == "bool":
+        w = [1.0, 0.0, 1.0, 0.0]
+    reduced = FF.reduce_loss(loss, weight, reduction)
+    terms = [w[0] * 1.0, 0.0, w[2] * 3.0, 0.0]
+    want = {"none": terms, "sum": sum(terms), "mean": sum(terms) / sum(w)}[reduction]
+    torch.testing.assert_close(reduced, torch.tensor(want, dtype=torch.float64))
+    (grad,) = torch.autograd.grad(reduced.sum(), loss)
+    scale = sum(w) if reduction == "mean" else 1.0
+    torch.testing.assert_close(grad, torch.tensor(w, dtype=torch.float64) / scale)
 
 @pytest.mark.parametrize("loss_cls", [FocusedL1, FocusedL2])
 @pytest.mark.parametrize("generic", [False, True])
