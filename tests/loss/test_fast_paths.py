@@ -27,6 +27,8 @@ def test_inductor_equals_eager_for_every_mask_kind(loss, mask_kind):
     logits = (6 * torch.randn(shape, generator=gen)).requires_grad_(True)
     target = 4 * torch.randn(shape, generator=gen)
     target.view(-1)[::5] = float("nan")
+    target.view(-1)[1::7] = float("inf")  # invalid as well
+    target.view(-1)[2::7] = -float("inf")
     mask = {
         "bool": torch.rand(shape, generator=gen) > 0.3,
         "float": torch.rand(shape, generator=gen),
