@@ -335,6 +335,18 @@ def test_gradcheck_float64(name, vmap, prior):
         )
 
 
+
+@pytest.mark.parametrize("name", [*LOSSES, "masked"])
+def test_a_target_that_alone_requires_grad_gets_minus_the_prediction_gradient(name):
+    # The losses depend on f - y only: d loss / dy = -d loss / df, also when pred needs none.
+    pred, target, logits, mask = _inputs()
+    fn = FF.masked_l1_loss if name == "masked" else LOSSES[name][0]
+    kwargs = {} if name == "masked" else {"logits": logits.detach()}
+    (want,) = torch.autograd.grad(fn(pred, target, mask=mask, **kwargs), pred)
+    target.requires_grad_(True)
+    (got,) = torch.autograd.grad(fn(pred.detach(), target, mask=mask, **kwargs), target)
+    torch.testing.assert_close(got, -want)
+
 def test_masked_l1_gradcheck():
     pred, target, _, mask = _inputs(shape=(2, 1, 3, 3))
     assert torch.autograd.gradcheck(
