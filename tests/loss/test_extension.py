@@ -299,3 +299,30 @@ def test_registering_refuses_what_a_lookup_could_not_use(registered):
     with pytest.raises(TypeError, match="prior registered as 'not-a-prior' made a "
                        "LinearVariance, not a Prior"):
         priors.get("not-a-prior")
+
+
+class _OwnPriorTerms(Prior):
+    """p(c) ~ exp(2 c), whose loss_terms gives its constant derivative in c as a float."""
+
+    log_normalizer = 0.0
+
+    def neg_log_prob(self, confidence, *, logits=None):
+        return -2.0 * (confidence if logits is None else torch.sigmoid(logits))
+
+    def loss_terms(self, confidence, *, logits=None, complement=None, need_grad=True):
+        if logits is not None:
+            return super().loss_terms(confidence, logits=logits, need_grad=need_grad)
+        return self.neg_log_prob(confidence), (-2.0 if need_grad else None)
+
+
+def test_a_prior_whose_loss_terms_give_a_float_gradient_matches_the_formula_of_record():
+    # As a map's constant d log b / dc may be a float, so may a prior's gradient; at c = 1,
+    # outside the clamp, it adds nothing.
+    pred = torch.zeros(4, dtype=torch.float64, requires_grad=True)
+    confidence = torch.tensor([0.1, 0.5, 0.9, 1.0], dtype=torch.float64, requires_grad=True)
+    fused, of_record = (
+        _gradients(FF.focused_l1_loss, pred, torch.ones(4, dtype=torch.float64), confidence,
+                   False, create_graph, prior=_OwnPriorTerms())
+        for create_graph in (False, True))
+    for a, b in zip(fused, of_record, strict=True):
+        torch.testing.assert_close(a, b)
