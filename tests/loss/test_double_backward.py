@@ -222,12 +222,14 @@ def test_first_order_gradient_with_graph_is_accurate_at_saturated_logits(name, c
     """In float32, the gradient that a create_graph backward returns equals the fused one where
     the sigmoid saturates. Autograd of torch.sigmoid takes dc/dl = c (1 - c) from the rounded c,
     which is 0 once c rounds to 1 (logits above 16.6): the data term and log b then dropped out,
-    and at l = 17 the gradient came out with the wrong sign."""
+    and at l = 17 the gradient came out with the wrong sign. Below -88 the other sign's exp
+    overflows, which must not reach the gradient (inf times a zero is NaN)."""
     fn, _ = LOSSES[name]
     vmap, prior = CONFIGS[config]
-    logits = torch.tensor([-30.0, -10.0, 0.0, 10.0, 12.0, 17.0, 30.0], requires_grad=True)
-    pred = torch.zeros(7)
-    target = torch.full((7,), 1000.0)
+    logits = torch.tensor([-1000.0, -100.0, -30.0, -10.0, 0.0, 10.0, 12.0, 17.0, 30.0],
+                          requires_grad=True)
+    pred = torch.zeros(9)
+    target = torch.full((9,), 1000.0)
     kwargs = dict(logits=logits, variance=vmap, prior=prior, logit_penalty=0.0, reduction="sum")
     (with_graph,) = torch.autograd.grad(fn(pred, target, **kwargs), logits, create_graph=True)
     (fused,) = torch.autograd.grad(fn(pred, target, **kwargs), logits)
