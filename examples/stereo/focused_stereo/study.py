@@ -29,13 +29,14 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
 from focused_loss.functional import DEFAULT_LOGIT_PENALTY
-from focused_stereo.errors import ConfigError
+from focused_stereo.errors import ConfigError, TrainingError
 from focused_stereo.evaluation.evaluate import evaluate
 from focused_stereo.files import atomic_write_text
 from focused_stereo.provenance import provenance
@@ -306,6 +307,12 @@ def run_study(
         runs = [run for seed in range(seeds)
                 for run in _runs_of_seed(seed, evaluations[seed].result(), gammas,
                                          paper_loss_gammas, seconds[seed])]
+    except BrokenProcessPool as error:  # a worker killed from outside (the OOM killer, kill -9)
+        runner.stop()
+        raise TrainingError(
+            "a worker process of the study died without finishing its run (killed, or out of "
+            "memory); the same command continues the study, fewer --jobs need less memory"
+        ) from error
     except BaseException:  # Ctrl-C, SIGTERM, or a run that failed: the others stop too
         runner.stop()
         raise

@@ -94,6 +94,14 @@ def test_interrupted_study_continues_without_training_again(toy_study):
     assert wider["budget"]["test_images"] == 3 and len(wider["runs"]) == 10
 
 
+def _is_running(pid):
+    """Whether process ``pid`` exists and has not ended (a zombie has ended)."""
+    try:
+        return (Path(f"/proc/{pid}") / "stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
 def _workers_of(pid):
     """The pids of the pool's worker processes of process ``pid``."""
     workers = []
@@ -108,10 +116,12 @@ def _workers_of(pid):
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc (Linux)")
-@pytest.mark.parametrize(("sent", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+@pytest.mark.parametrize(("sent", "code"), [
+    (signal.SIGINT, 130), (signal.SIGTERM, 143), ("worker killed", 2)])
 def test_an_interrupted_study_with_jobs_stops_its_runs_now(tmp_path, sent, code):
     # It waited for the running trainings to finish (--jobs 2: pool.shutdown waits), and on
     # Ctrl-C the workers, in the terminal's process group too, went on to the next queued run.
+    # A worker killed from outside (the OOM killer) gave the pool's traceback.
     out = tmp_path / "study"
     process = subprocess.Popen(
         [sys.executable, "-m", "focused_stereo", "study", "--budget", "quick", "--seeds", "2",
@@ -127,15 +137,24 @@ def test_an_interrupted_study_with_jobs_stops_its_runs_now(tmp_path, sent, code)
             time.sleep(0.1)
         workers = _workers_of(process.pid)
         assert len(workers) == 2
-        process.send_signal(sent)
+        if sent == "worker killed":
+            os.kill(workers[0], signal.SIGKILL)
+        else:
+            process.send_signal(sent)
         _, err = process.communicate(timeout=30)  # their 100000 steps would take hours
     finally:
-        alive = [pid for pid in workers if Path(f"/proc/{pid}").exists()]
+        alive = [pid for pid in workers if _is_running(pid)]
         for pid in [process.pid, *alive]:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
     assert process.returncode == code, err
-    assert err == "focused-stereo study: interrupted\n"
+    if sent == "worker killed":
+        # (after it, CPython's resource tracker may warn of the dead worker's semaphore)
+        first = err.splitlines()[0]
+        assert first.startswith("focused-stereo study: error: a worker process of the study died")
+        assert "the same command continues the study" in first and "Traceback" not in err
+    else:
+        assert err == "focused-stereo study: interrupted\n"
     assert not alive
     # As an interrupted single-job study: no temporaries; the runs start again when continued.
     assert not [p for p in out.rglob("*") if re.fullmatch(TEMPORARY_PATTERN, p.name)]
