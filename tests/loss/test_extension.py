@@ -326,3 +326,34 @@ def test_a_prior_whose_loss_terms_give_a_float_gradient_matches_the_formula_of_r
         for create_graph in (False, True))
     for a, b in zip(fused, of_record, strict=True):
         torch.testing.assert_close(a, b)
+
+
+class _FlatPriorTerms(Prior):
+    """An improper flat prior, -log p~ = 0.7, whose loss_terms give the value as a float."""
+
+    log_normalizer = 0.0
+
+    def neg_log_prob(self, confidence, *, logits=None):
+        return torch.full_like(confidence if logits is None else logits, 0.7)
+
+    def loss_terms(self, confidence, *, logits=None, complement=None, need_grad=True):
+        return 0.7, (0.0 if need_grad else None)
+
+
+@pytest.mark.parametrize("from_logits", [True, False])
+def test_a_prior_whose_loss_terms_give_a_float_value_adds_it(from_logits):
+    # Known values, b = 5 - 4 c: |d| / b + log b + 0.7, and d/dc = -4 (1 - |d| / b) / b.
+    c = torch.tensor([0.1, 0.5, 0.9], dtype=torch.float64)
+    d = torch.tensor([2.0, -1.0, 0.5], dtype=torch.float64)
+    confidence_input = (torch.logit(c) if from_logits else c).requires_grad_(True)
+    pred = d.clone().requires_grad_(True)
+    key = "logits" if from_logits else "confidence"
+    loss = FF.focused_l1_loss(pred, torch.zeros(3, dtype=torch.float64),
+                              **{key: confidence_input}, prior=_FlatPriorTerms(),
+                              reduction="none", logit_penalty=0.0)
+    b = 5.0 - 4.0 * c
+    torch.testing.assert_close(loss, d.abs() / b + b.log() + 0.7)
+    g_pred, g_conf = torch.autograd.grad(loss.sum(), (pred, confidence_input))
+    g_c = -4.0 * (1.0 - d.abs() / b) / b
+    torch.testing.assert_close(g_pred, d.sign() / b)
+    torch.testing.assert_close(g_conf, g_c * c * (1.0 - c) if from_logits else g_c)
