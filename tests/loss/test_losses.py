@@ -616,8 +616,10 @@ def test_flags_must_be_bools(call, value):
 def test_values_that_would_be_silently_wrong_are_refused_by_default():
     pred, target, logits, mask = _inputs(shape=(2, 1, 4, 4))
     conf = torch.sigmoid(logits.detach())
-    for bad in (conf + 1.0, conf - 1.0, torch.full_like(conf, float("nan"))):
-        message = r"confidence of shape \(2, 1, 4, 4\) (must lie in \[0, 1\]|has NaN values)"
+    out_of_range = r"must lie in \[0, 1\], found values in"
+    for bad, problem in ((conf + 1.0, out_of_range), (conf - 1.0, out_of_range),
+                         (torch.full_like(conf, float("nan")), "has NaN values")):
+        message = r"confidence of shape \(2, 1, 4, 4\) " + problem
         with pytest.raises(ValueError, match=message):
             FocusedL1()(pred, target, bad)
         with pytest.raises(ValueError, match=message):
@@ -629,6 +631,8 @@ def test_values_that_would_be_silently_wrong_are_refused_by_default():
     nan_mask[0, 0, 0, 0] = float("nan")
     with pytest.raises(ValueError, match="mask of shape .* has NaN weights"):
         MaskedL1()(pred, target, mask=nan_mask)
+    with pytest.raises(ValueError, match="mask of shape .* has infinite weights"):
+        MaskedL1()(pred, target, mask=nan_mask.nan_to_num(nan=math.inf))
     bad_logits = logits.detach().clone()
     bad_logits[0, 0, 0, 0] = float("nan")  # not silent: it shows in the loss
     assert torch.isnan(FocusedL1()(pred, target, logits=bad_logits))
