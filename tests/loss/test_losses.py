@@ -271,6 +271,26 @@ def test_a_weighted_mean_does_not_depend_on_the_weights_scale(case, scale, creat
         torch.testing.assert_close(r, w)  # the shared reduction weighs alike
 
 
+@pytest.mark.parametrize("create_graph", [False, True])
+@pytest.mark.parametrize("case", MEAN_CASES)
+def test_float16_weights_weigh_the_mean_with_their_own_values(case, create_graph):
+    # Divided by their largest in float16, weights 1 and 3 became 1/3 rounded by 2.4e-4, which
+    # moved the mean far past float32's rounding. The scaling runs in the computation's dtype.
+    fn = MEAN_CASES[case]
+    gen = torch.Generator().manual_seed(5)
+    pred = (10 * torch.randn(3, 8, generator=gen)).requires_grad_(True)
+    target = 10 * torch.randn(3, 8, generator=gen)
+    logits = (2 * torch.randn(3, 8, generator=gen)).requires_grad_(True)
+    weights = torch.tensor([1.0, 3.0], dtype=torch.float16).repeat(12).view(3, 8)
+    got = fn(pred, target, logits, mask=weights)
+    w = weights.double()
+    want = (fn(pred, target, logits, reduction="none").double() * w).sum() / w.sum()
+    torch.testing.assert_close(got.double(), want, rtol=2e-6, atol=0.0)
+    for g, r in zip(torch.autograd.grad(got, (pred, logits), create_graph=create_graph),
+                    torch.autograd.grad(want, (pred, logits)), strict=True):
+        torch.testing.assert_close(g, r)
+
+
 @pytest.mark.parametrize("scale", [1e37, 3e37])
 def test_reduce_loss_of_a_weighted_map_stays_finite_for_large_weights(scale):
     # Each weighted term is finite, their sum over 16 elements was not.
