@@ -526,6 +526,29 @@ def test_empty_mask_gives_zero_with_zero_gradients(reduction):
             assert all(torch.all(g == 0) for g in grads)
 
 
+@pytest.mark.parametrize("name", ["l1", "l2", "masked_l1"])
+def test_float16_inputs_are_computed_and_reduced_in_float32(name):
+    # 1e5 elements whose loss exceeds 1: in float16 their sum (and the mean's count) is inf.
+    n = 100_000
+    pred = torch.zeros(n, dtype=torch.float16, requires_grad=True)
+    target = torch.ones(n, dtype=torch.float16)
+    logits = torch.zeros(n, dtype=torch.float16, requires_grad=True)  # c = 1/2, b = 3
+    if name == "masked_l1":
+        loss_of = lambda reduction: FF.masked_l1_loss(pred, target, reduction=reduction)  # noqa: E731
+        each = 1.0
+    else:
+        loss_of = lambda reduction: LOSSES[name][0](  # noqa: E731
+            pred, target, logits=logits, reduction=reduction, logit_penalty=0.0)
+        # |d| / b or d^2 / (2 b^2), + log b - log c
+        each = (1 / 18 if name == "l2" else 1 / 3) + math.log(3.0) + math.log(2.0)
+    for reduction, want in (("sum", n * each), ("mean", each)):
+        loss = loss_of(reduction)
+        assert loss.dtype == torch.float32
+        # float32's own rounding of a sum of 1e5 equal terms reaches some 1e-5 here
+        torch.testing.assert_close(loss, torch.tensor(want), rtol=1e-4, atol=0.0)
+    assert torch.autograd.grad(loss, pred)[0].dtype == torch.float16
+
+
 def test_autocast_cpu_bfloat16():
     gen = torch.Generator().manual_seed(0)
     conv = nn.Conv2d(3, 2, 3, padding=1)
