@@ -53,6 +53,22 @@ def _inputs(shape=(2, 3, 5, 4), conf_shape=None, dtype=torch.float64, seed=0):
 
 # --- known values --------------------------------------------------------------------------
 
+@pytest.mark.parametrize("reduction", ["sum", "mean"])
+def test_a_reduction_of_many_equal_terms_is_as_accurate_as_torchs_sum(reduction):
+    # Each chunk was reduced with torch.dot, which adds in float32 lane by lane: 1e6 equal terms
+    # came out 3.7e-5 relative low, where F.l1_loss is off by 2e-7.
+    n, value = 10**6, 2.1250927448272705
+    pred, target = torch.zeros(n), torch.full((n,), value)
+    exact = value * (n if reduction == "sum" else 1)
+    logits = torch.full((n,), 3.0)
+    focused = FocusedL1(reduction=reduction)(pred, target, logits=logits)
+    expected = FocusedL1(reduction=reduction)(pred[:1].double(), target[:1].double(),
+                                              logits=logits[:1].double()).item()
+    assert float(FF.masked_l1_loss(pred, target, reduction=reduction)) == pytest.approx(
+        exact, rel=1e-6)
+    assert float(focused) == pytest.approx(expected * (n if reduction == "sum" else 1), rel=1e-6)
+
+
 def test_known_values_l1_by_hand():
     pred = torch.tensor([0.0, 0.0, 2.0])
     target = torch.tensor([10.0, 0.1, 2.0])
