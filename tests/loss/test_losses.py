@@ -450,6 +450,21 @@ def test_the_maps_known_values():
                                torch.tensor([4.0, 2.0, 1.0], dtype=torch.float64))
     torch.testing.assert_close(LinearVariance(k=4.0, a=5.0)(c),
                                torch.tensor([5.0, 3.0, 1.0], dtype=torch.float64))
+    # the bounds are b(1) and b(0)
+    assert (ExponentialVariance(b_min=1.0, b_max=4.0).b_min,
+            ExponentialVariance(b_min=1.0, b_max=4.0).b_max) == (1.0, 4.0)
+    assert (LinearVariance(k=4.0, a=5.0).b_min, LinearVariance(k=4.0, a=5.0).b_max) == (1.0, 5.0)
+
+
+@pytest.mark.parametrize("prior", [PowerPrior(0.0), PowerPrior(2.0), UniformPrior(),
+                                   BetaPrior(1.0, 2.5), BetaPrior(2.5, 1.0), BetaPrior(2.0, 3.0)],
+                         ids=repr)
+def test_the_priors_neg_log_prob_is_minus_the_beta_log_density(prior):
+    # Called directly, as the losses never do at c = 0 and 1 (they clamp c): a zero exponent
+    # there gives 0 * log 0 = 0, not NaN.
+    c = torch.tensor([0.0, 0.25, 0.5, 0.9, 1.0], dtype=torch.float64)
+    torch.testing.assert_close(prior.neg_log_prob(c) + prior.log_normalizer,
+                               -formula_prior(prior).log_prob(c))
 
 
 @given(
@@ -711,6 +726,8 @@ def test_parameter_errors():
         LinearVariance(k=0.0, a=1.0)
     with pytest.raises(ValueError, match="b_min < b_max"):
         ExponentialVariance(b_min=2.0, b_max=1.0)
+    with pytest.raises(ValueError, match="b_min < b_max"):
+        ExponentialVariance(b_min=2.0, b_max=2.0)  # a constant map
     with pytest.raises(ValueError, match="gamma >= 0"):
         PowerPrior(-1.0)
     with pytest.raises(ValueError, match="alpha > 0"):
