@@ -456,6 +456,14 @@ def test_the_maps_known_values():
     assert (LinearVariance(k=4.0, a=5.0).b_min, LinearVariance(k=4.0, a=5.0).b_max) == (1.0, 5.0)
 
 
+def test_the_priors_and_maps_reprs_name_each_parameter():
+    # The reprs are the ids of parametrized tests, and test_optimum caches by them.
+    assert [repr(x) for x in (PowerPrior(2.5), UniformPrior(), BetaPrior(2.0, 3.0),
+                              LinearVariance(k=3.0, a=4.5), ExponentialVariance(0.5, 3.0))] == [
+        "PowerPrior(gamma=2.5)", "UniformPrior()", "BetaPrior(alpha=2.0, beta=3.0)",
+        "LinearVariance(k=3.0, a=4.5)", "ExponentialVariance(b_min=0.5, b_max=3.0)"]
+
+
 @pytest.mark.parametrize("prior", [PowerPrior(0.0), PowerPrior(2.0), UniformPrior(),
                                    BetaPrior(1.0, 2.5), BetaPrior(2.5, 1.0), BetaPrior(2.0, 3.0)],
                          ids=repr)
