@@ -209,11 +209,9 @@ class BetaPrior(Prior):
     def __init__(self, alpha: float = 2.0, beta: float = 1.0) -> None:
         self.alpha = real_parameter("BetaPrior", "alpha", alpha, above=0.0, float32=True)
         self.beta = real_parameter("BetaPrior", "beta", beta, above=0.0, float32=True)
-        try:
-            log_z = self.log_normalizer
-        except OverflowError:  # math.lgamma of a huge parameter
-            log_z = math.nan
-        # Finite in float32, where the loss adds it (full=True).
+        # Finite in float32, where the loss adds it (full=True). math.lgamma cannot overflow here:
+        # alpha + beta is at most twice float32's largest number.
+        log_z = self.log_normalizer
         if not abs(log_z) <= FLOAT32_MAX:
             raise ValueError(f"BetaPrior: alpha={self.alpha} and beta={self.beta} are too large "
                              "for a finite log normaliser in float32")
