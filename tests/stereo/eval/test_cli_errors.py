@@ -10,6 +10,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import time
 
 import pytest
 import torch
@@ -432,20 +433,23 @@ def test_a_failing_evaluation_write_names_the_output_not_the_staged_file(run, tm
     assert (out / "report.md").read_text() == "earlier report"
 
 
+def _left_by_a_killed_writer(*paths):
+    """Files as a killed writer leaves them: older than the minute a live writer is given."""
+    past = time.time() - 120
+    for path in paths:
+        path.write_text("partial")
+        os.utime(path, (past, past))
+
+
 def test_a_run_removes_what_a_killed_run_left_of_its_own_writes_only(tmp_path, capsys):
     # Only checkpoints/ was cleaned: a run killed while rewriting config.yaml or log.jsonl left
     # its temporary in the run folder for good. A user's file of that form stays.
-    import time
-
     run_dir = tmp_path / "run"
     run_dir.mkdir()
     stale = [run_dir / ".config.yaml.k2_x9abc.tmp", run_dir / ".log.jsonl.q1w2e3r4.tmp"]
     kept = [run_dir / ".notes.20240101.tmp", run_dir / ".config.yaml.young123.tmp"]
-    past = time.time() - 120
-    for path in [*stale, *kept]:
-        path.write_text("partial")
-        if path != kept[1]:  # a live writer's, modified just now
-            os.utime(path, (past, past))
+    _left_by_a_killed_writer(*stale, kept[0])
+    kept[1].write_text("partial")  # a live writer's, modified just now
     assert main(_train_args(run_dir)) == 0
     capsys.readouterr()
     assert [path for path in [*stale, *kept] if path.exists()] == kept
@@ -455,8 +459,6 @@ def test_an_evaluation_removes_the_staging_folders_of_killed_ones_only(run, tmp_
     # An evaluation killed (SIGKILL) before its clean-up left .evaluate-<random>/ in --out for
     # good. A live one holds a lock on its folder; one just made may not hold it yet.
     fcntl = pytest.importorskip("fcntl")
-    import time
-
     out = tmp_path / "eval"
     folders = {name: out / name for name in (".evaluate-dead_k2j", ".evaluate-live_k2j",
                                              ".evaluate-youngk2j", ".evaluate-notes")}
@@ -482,8 +484,6 @@ def test_an_evaluation_removes_the_staging_folders_of_killed_ones_only(run, tmp_
 
 def test_predict_removes_what_a_killed_predict_left_of_its_own_files_only(run, tmp_path,
                                                                          capsys):
-    import time
-
     from PIL import Image
 
     for name in ("l.png", "r.png"):
@@ -492,10 +492,7 @@ def test_predict_removes_what_a_killed_predict_left_of_its_own_files_only(run, t
     out.mkdir()
     stale = [out / ".l_disparity.pfm.k2_x9abc.tmp", out / ".l_confidence.png.q1w2e3r4.tmp"]
     kept = [out / ".notes.20240101.tmp", out / ".l.png.k2_x9abc.tmp"]
-    past = time.time() - 120
-    for path in [*stale, *kept]:
-        path.write_text("partial")
-        os.utime(path, (past, past))
+    _left_by_a_killed_writer(*stale, *kept)
     assert main(["predict", "--checkpoint", str(run / "checkpoints" / "last.pt"),
                  str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--out", str(out),
                  "--no-progress"]) == 0
