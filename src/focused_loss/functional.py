@@ -74,7 +74,7 @@ Implementation notes, shared by every loss here:
 * Repeated calls on the same inputs give bit-identical results. A reduced value may differ in
   its last bits with the number of intra-op threads (torch's sums split the work by thread); the
   per-element values and the gradients do not. Eager sums are torch's pairwise ``sum``, as
-  accurate as :func:`torch.nn.functional.l1_loss`'s; compiled ones are inductor's, which adds
+  accurate as ``torch.nn.functional.l1_loss``'s; compiled ones are inductor's, which adds
   4096 terms at a time in float32 (1e6 equal terms: 4e-5 relative).
 * Nothing here synchronises with the device. The value checks of ``validate_args=True`` (the
   default, as in :mod:`torch.distributions`) raise a ``ValueError`` on the CPU and run as an
