@@ -170,8 +170,6 @@ def predict_files(
         out_dir / f"{stem}_confidence.png" if has_confidence else None,
         out_dir / f"{stem}_confidence.pfm" if has_confidence else None,
     )
-    # What a predict killed while writing them left (out_dir may hold the user's own files).
-    remove_stale_temporaries(out_dir, of=[f"{stem}{suffix}" for suffix in _OUTPUT_SUFFIXES])
     write_pfm(files.disparity_pfm, disparity)
     save_png(files.disparity_png, disparity_to_color(disparity))
     # clipped where finite: a non-finite prediction (+inf included) is written as 0, "invalid"
@@ -312,6 +310,13 @@ def predict_many(
     """:func:`predict_files` for every pair, each into its folder under ``out_dir`` (see the
     module docstring), with a progress bar over the pairs when there are several."""
     dirs = _output_dirs([left for left, _ in pairs], Path(out_dir))
+    # What a predict killed while writing these files left; once per folder, not per pair (a
+    # scan of a folder of thousands), and only of these files (it may hold the user's own).
+    owned: dict[Path, list[str]] = {}
+    for (left, _), folder in zip(pairs, dirs, strict=True):
+        owned.setdefault(folder, []).extend(f"{left.stem}{end}" for end in _OUTPUT_SUFFIXES)
+    for folder, names in owned.items():
+        remove_stale_temporaries(folder, of=names)
     written = []
     bar = tqdm(zip(pairs, dirs, strict=True), total=len(pairs), unit="pair", desc="predict",
                disable=not progress or len(pairs) < 2)
