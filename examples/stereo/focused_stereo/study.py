@@ -307,14 +307,13 @@ def run_study(
         runs = [run for seed in range(seeds)
                 for run in _runs_of_seed(seed, evaluations[seed].result(), gammas,
                                          paper_loss_gammas, seconds[seed])]
-    except BrokenProcessPool as error:  # a worker killed from outside (the OOM killer, kill -9)
+    except BaseException as error:  # Ctrl-C, SIGTERM, or a run that failed: the others stop too
         runner.stop()
-        raise TrainingError(
-            "a worker process of the study died without finishing its run (killed, or out of "
-            "memory); the same command continues the study, fewer --jobs need less memory"
-        ) from error
-    except BaseException:  # Ctrl-C, SIGTERM, or a run that failed: the others stop too
-        runner.stop()
+        if isinstance(error, BrokenProcessPool):  # a worker killed from outside (OOM, kill -9)
+            raise TrainingError(
+                "a worker process of the study died without finishing its run (killed, or out "
+                "of memory); the same command continues the study, fewer --jobs need less memory"
+            ) from error
         raise
     finally:
         runner.close()
